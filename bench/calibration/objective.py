@@ -1,0 +1,107 @@
+"""The paper's objective (eq. 4) with its dot-product constraint (eq. 7) as a penalty.
+
+    f(θ) = Σ_k |‖K(m_k − b)‖² − F²|  +  μ · 2F · N · rms_k(ĝ_k·K(m_k − b) − F·sin I)
+
+The first term is eq. 4 exactly (its √((·)²) is an absolute value).  The paper states
+eq. 7 (ĝ·B = c, c fixed by the dip) as a constraint without saying how it is enforced; we
+add it as a penalty.  The factor 2F puts a dot-product error δ in the same units as the
+magnitude term (‖B‖² − F² ≈ 2F·δ‖B‖), N·rms makes it comparable to the sum, and μ (default
+1) weighs it.  Squared-then-rooted (rather than L1) lets the penalty be computed from a
+12×12 moment matrix, independent of the sample count.
+
+Both terms are evaluated for a whole population at once: ‖K(m − b)‖² is a quadric in m,
+so it is one product of the N×10 monomial matrix of m with the population's 10 quadric
+coefficients.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from bench.calibration.params import unpack
+
+Array = NDArray[np.float64]
+_QUADRIC_INDEX = np.array([0, 4, 8, 1, 2, 5])  # A11 A22 A33 A12 A13 A23 of a flattened 3×3
+
+
+class PaperObjective:
+    """Callable objective: ``f(population (P×12)) → (P,)``, vectorised over P and samples."""
+
+    def __init__(self, g: ArrayLike, m: ArrayLike, field_uT: float, dip_deg: float,
+                 penalty_weight: float = 1.0, weights: ArrayLike | None = None) -> None:
+        m = np.asarray(m, float)
+        g = np.asarray(g, float)
+        self.m = m
+        self.g_unit = g / np.linalg.norm(g, axis=1, keepdims=True)
+        self.field_uT = float(field_uT)
+        self.dip_deg = float(dip_deg)
+        self.dot_ref = self.field_uT * np.sin(np.radians(dip_deg))
+        self.penalty_weight = float(penalty_weight)
+        self.n = len(m)
+        w = np.ones(self.n) if weights is None else np.asarray(weights, float)
+        self.weights = w
+        x, y, z = m.T
+        # Monomials of m: the quadric ‖K(m − b)‖² − F² = c·Φ, one row per monomial.
+        self._phi_t = np.ascontiguousarray(np.stack(
+            [x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, x, y, z, np.ones_like(x)]))
+        # Dot-product features ĝ_i m_j (9) and ĝ_i (3): ĝ·K(m − b) = Ψ·(vec K, −K b).
+        gu = self.g_unit
+        psi = np.concatenate([(gu[:, :, None] * m[:, None, :]).reshape(self.n, 9), gu], axis=1)
+        wn = w / w.sum()
+        self._psi_moment = psi.T @ (psi * wn[:, None])  # E_w[ψψᵀ]
+        self._psi_mean = wn @ psi  # E_w[ψ]
+        self._penalty_scale = self.penalty_weight * 2.0 * self.field_uT * w.sum()
+        self._m_t = np.ascontiguousarray(m.T)
+        self._g_unit_t = np.ascontiguousarray(self.g_unit.T)
+        self.evaluations = 0
+
+    def __call__(self, population: ArrayLike) -> Array:
+        pop = np.asarray(population, float)
+        if pop.ndim == 1:
+            pop = pop[None, :]
+        self.evaluations += len(pop)
+        K = pop[:, :9].reshape(-1, 3, 3)
+        b = pop[:, 9:, None]
+        Kb = np.matmul(K, b)
+        f = self._magnitude_term(K, b)
+        if self.penalty_weight:
+            f += self._penalty_term(pop, Kb)
+        return f
+
+    def _magnitude_term(self, K: Array, b: Array) -> Array:
+        A = np.matmul(K.transpose(0, 2, 1), K)  # KᵀK
+        Ab = np.matmul(A, b)
+        coef = np.empty((len(K), 10))
+        coef[:, :6] = A.reshape(-1, 9)[:, _QUADRIC_INDEX]
+        coef[:, 6:9] = -2.0 * Ab[:, :, 0]
+        coef[:, 9] = (b * Ab).sum(axis=(1, 2)) - self.field_uT**2
+        r = coef @ self._phi_t
+        np.abs(r, out=r)
+        return r @ self.weights
+
+    def _penalty_term(self, pop: Array, Kb: Array) -> Array:
+        d = np.empty((len(pop), 12))
+        d[:, :9] = pop[:, :9]
+        d[:, 9:] = -Kb[:, :, 0]
+        c = self.dot_ref
+        mean_sq = ((d @ self._psi_moment) * d).sum(axis=1) - 2.0 * c * (d @ self._psi_mean)
+        mean_sq += c * c
+        np.maximum(mean_sq, 0.0, out=mean_sq)
+        return self._penalty_scale * np.sqrt(mean_sq)
+
+    def plain(self, population: ArrayLike) -> Array:
+        """The same objective computed the direct way, from B = K(m − b) for every sample.
+
+        A reference for tests, and the objective an outside optimiser library is handed
+        in the benchmark: it is what a user of such a library would write.
+        """
+        pop = np.atleast_2d(np.asarray(population, float))
+        K, b = unpack(pop)
+        B = np.tensordot(K, self._m_t, axes=([2], [0]))  # P×3×N
+        B -= np.matmul(K, b[:, :, None])
+        mag = np.abs(np.sum(B * B, axis=1) - self.field_uT**2) @ self.weights
+        dot = np.sum(B * self._g_unit_t, axis=1) - self.dot_ref
+        wn = self.weights / self.weights.sum()
+        rms = np.sqrt((dot * dot) @ wn)
+        return mag + self._penalty_scale * rms

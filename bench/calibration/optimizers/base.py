@@ -1,0 +1,53 @@
+"""What every population optimiser shares: its result type and small helpers."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+PopulationObjective = Callable[[Array], Array]  # (P×D) → (P,)
+
+
+@dataclass
+class OptimizerResult:
+    """The common result: best parameters, their objective, and how the search went."""
+
+    method: str
+    x: Array
+    fun: float
+    history: Array  # best objective after each iteration (convergence plot)
+    evaluations: int
+    runtime_s: float
+    seed: int | None
+
+
+def expert_indices(fitness: Array, uniform: Array) -> Array:
+    """For each member, a random expert among the members strictly better than it.
+
+    The best member (no one better) gets the global best, i.e. itself.  ``uniform`` holds
+    one U[0, 1) draw per member.
+    """
+    order = np.argsort(fitness, kind="stable")
+    better_count = np.searchsorted(fitness[order], fitness, side="left")
+    pick = np.floor(uniform * np.maximum(better_count, 1)).astype(int)
+    return order[np.minimum(pick, np.maximum(better_count - 1, 0))]
+
+
+def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Array) -> Array:
+    """SO's practice phase (the paper's eq. 9): local moves that shrink as 1/t.
+
+    ``branch`` True: ``x + (1 − 2r)/t · x``; False: ``x + (lb + r(ub − lb))/t``.
+    """
+    local = x + (1.0 - 2.0 * r) / t * x
+    wide = x + (lb + r * (ub - lb)) / t
+    return np.where(branch[:, None], local, wide)
+
+
+def clip_(x: Array, lb: Array, ub: Array) -> Array:
+    np.maximum(x, lb, out=x)
+    np.minimum(x, ub, out=x)
+    return x

@@ -1,0 +1,62 @@
+"""Global-best particle swarm optimisation, as the seed paper's baseline (its Table 1).
+
+20 particles, c1 = 2 (cognitive), c2 = 1.5 (social).  The paper gives no inertia; we use
+the usual linearly decreasing inertia w = 0.9 → 0.4 (Shi & Eberhart 1998), switchable.
+Velocities are clamped to ``vmax_fraction`` of the search range; positions are clipped to
+the bounds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from bench.calibration.optimizers.base import (
+    Array,
+    OptimizerResult,
+    PopulationObjective,
+    clip_,
+)
+
+
+@dataclass(frozen=True)
+class PSOOptions:
+    c1: float = 2.0
+    c2: float = 1.5
+    w_start: float = 0.9
+    w_end: float = 0.4
+    vmax_fraction: float = 0.2
+
+
+def pso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
+        iterations: int = 600, seed: int | None = None,
+        options: PSOOptions = PSOOptions()) -> OptimizerResult:
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    dim = len(lb)
+    span = ub - lb
+    vmax = options.vmax_fraction * span
+    x = lb + rng.random((population, dim)) * span
+    v = np.zeros_like(x)
+    fx = objective(x)
+    pbest, pbest_f = x.copy(), fx.copy()
+    g = int(np.argmin(pbest_f))
+    history = np.empty(iterations)
+    for t in range(iterations):
+        w = options.w_start + (options.w_end - options.w_start) * t / max(iterations - 1, 1)
+        r = rng.random((2, population, dim))
+        v *= w
+        v += options.c1 * r[0] * (pbest - x) + options.c2 * r[1] * (pbest[g] - x)
+        clip_(v, -vmax, vmax)
+        x += v
+        clip_(x, lb, ub)
+        fx = objective(x)
+        improved = fx < pbest_f
+        pbest[improved] = x[improved]
+        pbest_f[improved] = fx[improved]
+        g = int(np.argmin(pbest_f))
+        history[t] = pbest_f[g]
+    return OptimizerResult("pso", pbest[g].copy(), float(pbest_f[g]), history,
+                           population * (iterations + 1), time.perf_counter() - start, seed)

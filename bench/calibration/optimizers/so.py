@@ -1,0 +1,69 @@
+"""Skill optimization (SO), Givi & Hubalovska, CMC 74(1):179–202 (2023).
+
+Each iteration, every member goes through two phases, each accepted only if it improves:
+
+1. *Acquiring skills from experts* (exploration): an expert E is drawn at random from the
+   members with a better objective (the global best if none);
+   ``x' = x + r ⊙ (E − I ⊙ x)``, I ∈ {1, 2} per dimension, and r — with probability ½
+   each — one scalar or one number per dimension.
+2. *Practice* (exploitation), with probability ½ each:
+   ``x' = x + (1 − 2r)/t ⊙ x`` or ``x' = x + (lb + r ⊙ (ub − lb))/t``.
+
+No control parameters besides the population N and iterations T; 2N evaluations per
+iteration.  Choice: the phases update the whole population at once (the original updates
+member by member), so each phase is one vectorised objective call; experts are chosen
+from the objective values at the start of the phase.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from bench.calibration.optimizers.base import (
+    Array,
+    OptimizerResult,
+    PopulationObjective,
+    clip_,
+    expert_indices,
+    practice_step,
+)
+
+
+def learn_from_experts(x: Array, fx: Array, rng: np.random.Generator) -> Array:
+    """SO phase 1 candidates for the whole population."""
+    n, dim = x.shape
+    experts = x[expert_indices(fx, rng.random(n))]
+    scalar_r = rng.random(n) < 0.5
+    r = np.where(scalar_r[:, None], rng.random((n, 1)), rng.random((n, dim)))
+    intensity = rng.integers(1, 3, size=(n, dim))
+    return x + r * (experts - intensity * x)
+
+
+def accept(x: Array, fx: Array, cand: Array, fc: Array) -> None:
+    """Greedy selection, in place: a member moves only if its candidate is better."""
+    better = fc < fx
+    x[better] = cand[better]
+    fx[better] = fc[better]
+
+
+def so(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
+       iterations: int = 600, seed: int | None = None) -> OptimizerResult:
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    dim = len(lb)
+    x = lb + rng.random((population, dim)) * (ub - lb)
+    fx = objective(x)
+    history = np.empty(iterations)
+    for t in range(1, iterations + 1):
+        cand = clip_(learn_from_experts(x, fx, rng), lb, ub)
+        accept(x, fx, cand, objective(cand))
+        r = rng.random((population, dim))
+        branch = rng.random(population) < 0.5
+        cand = clip_(practice_step(x, t, lb, ub, r, branch), lb, ub)
+        accept(x, fx, cand, objective(cand))
+        history[t - 1] = fx.min()
+    best = int(np.argmin(fx))
+    return OptimizerResult("so", x[best].copy(), float(fx[best]), history,
+                           population * (2 * iterations + 1), time.perf_counter() - start, seed)

@@ -1,0 +1,154 @@
+"""Sample sets: the calibration input, and its CSV format (the ``magbench calibrate`` contract).
+
+CSV: a header row; required columns ``t_s,gx,gy,gz,mx,my,mz``; optional
+``temp_c,outer_deg,inner_deg``.  g is the gravity vector in sensor axes (m/s²), m the raw
+magnetometer reading (µT).
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bench.errors import UserInputError
+
+REQUIRED = ("t_s", "gx", "gy", "gz", "mx", "my", "mz")
+OPTIONAL = ("temp_c", "outer_deg", "inner_deg")
+MIN_SAMPLES = 30
+FORMAT_HINT = "expected header t_s,gx,gy,gz,mx,my,mz[,temp_c,outer_deg,inner_deg]"
+
+
+@dataclass
+class SampleSet:
+    """Time-stamped gravity (m/s²) and raw magnetometer (µT) vectors in sensor axes."""
+
+    t_s: NDArray[np.float64]
+    g: NDArray[np.float64]
+    m: NDArray[np.float64]
+    temp_c: NDArray[np.float64] | None = None
+    outer_deg: NDArray[np.float64] | None = None
+    inner_deg: NDArray[np.float64] | None = None
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def subset(self, mask: NDArray[np.bool_]) -> SampleSet:
+        def pick(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+            return None if a is None else a[mask]
+
+        return SampleSet(self.t_s[mask], self.g[mask], self.m[mask], pick(self.temp_c),
+                         pick(self.outer_deg), pick(self.inner_deg))
+
+
+def check_units(samples: SampleSet, source: str = "samples") -> None:
+    """Catch the usual unit mistakes: nT for µT, g for m/s²."""
+    if len(samples) < MIN_SAMPLES:
+        raise UserInputError(
+            f"{source}: only {len(samples)} samples; a calibration needs at least "
+            f"{MIN_SAMPLES} (12 parameters), record a longer run")
+    m_med = float(np.median(np.linalg.norm(samples.m, axis=1)))
+    if m_med > 2000.0:
+        raise UserInputError(
+            f"{source}: magnetometer readings are about {m_med:.0f} — that looks like nT; "
+            "give mx,my,mz in µT (divide by 1000)")
+    g_med = float(np.median(np.linalg.norm(samples.g, axis=1)))
+    if not 5.0 < g_med < 15.0:
+        hint = " — that looks like g units; multiply by 9.80665" if 0.5 < g_med < 1.5 else ""
+        raise UserInputError(
+            f"{source}: gravity readings have magnitude about {g_med:.3g}{hint}; "
+            "give gx,gy,gz in m/s² (about 9.81)")
+
+
+def load_csv(path: str | Path) -> SampleSet:
+    """Read and validate a samples CSV; every problem raises one clear UserInputError."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise UserInputError(f"{path}: no such file; give the path of a samples CSV") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserInputError(f"{path}: cannot read it ({exc}); give a UTF-8 CSV file") from None
+    rows = list(csv.reader(line for line in text.splitlines() if line.strip()))
+    if not rows:
+        raise UserInputError(f"{path}: the file is empty; {FORMAT_HINT}")
+    header = [h.strip() for h in rows[0]]
+    _check_header(path, header)
+    if len(rows) == 1:
+        raise UserInputError(f"{path}: a header but no samples; record some data first")
+    wanted = [c for c in REQUIRED + OPTIONAL if c in header]
+    index = {c: header.index(c) for c in wanted}
+    values = np.empty((len(rows) - 1, len(wanted)))
+    for r, row in enumerate(rows[1:]):
+        line = r + 2
+        if len(row) != len(header):
+            raise UserInputError(
+                f"{path}: line {line} has {len(row)} cells, the header has {len(header)}; "
+                "fix or remove that row")
+        for c, name in enumerate(wanted):
+            cell = row[index[name]].strip()
+            if not cell:
+                raise UserInputError(
+                    f"{path}: line {line}, column {name} is empty; "
+                    "remove the row or fill in the value")
+            try:
+                v = float(cell)
+            except ValueError:
+                raise UserInputError(
+                    f"{path}: line {line}, column {name}: {cell!r} is not a number; "
+                    "fix the cell or remove the row") from None
+            if not math.isfinite(v):
+                raise UserInputError(
+                    f"{path}: line {line}, column {name} is {cell}; "
+                    "remove the row or fill in the value") from None
+            values[r, c] = v
+    col = {name: values[:, c] for c, name in enumerate(wanted)}
+    samples = SampleSet(
+        t_s=col["t_s"],
+        g=np.column_stack([col["gx"], col["gy"], col["gz"]]),
+        m=np.column_stack([col["mx"], col["my"], col["mz"]]),
+        temp_c=col.get("temp_c"), outer_deg=col.get("outer_deg"), inner_deg=col.get("inner_deg"))
+    check_units(samples, str(path))
+    return samples
+
+
+def _check_header(path: Path, header: list[str]) -> None:
+    missing = [c for c in REQUIRED if c not in header]
+    if not missing:
+        return
+    try:
+        [float(h) for h in header]
+        raise UserInputError(f"{path}: the first row is numbers, not a header; {FORMAT_HINT}")
+    except ValueError:
+        pass
+    hints = []
+    unknown = [h for h in header if h not in REQUIRED + OPTIONAL]
+    for name in missing:
+        close = difflib.get_close_matches(name, unknown, n=1, cutoff=0.5)
+        if close:
+            hints.append(f"rename {close[0]!r} to {name!r}")
+    hint = ("; " + ", ".join(hints)) if hints else f"; {FORMAT_HINT}"
+    raise UserInputError(f"{path}: missing column(s) {', '.join(missing)}{hint}")
+
+
+def save_csv(samples: SampleSet, path: str | Path) -> None:
+    """Write the calibrate input format; written to a temporary name first, then renamed."""
+    path = Path(path)
+    cols = list(REQUIRED)
+    data = [samples.t_s, *samples.g.T, *samples.m.T]
+    for name in OPTIONAL:
+        extra = getattr(samples, name)
+        if extra is not None:
+            cols.append(name)
+            data.append(extra)
+    tmp = path.with_name(path.name + ".part")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(cols)
+        writer.writerows(np.column_stack(data).tolist())
+    tmp.replace(path)

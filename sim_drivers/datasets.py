@@ -1,0 +1,114 @@
+"""Generated calibration data sets with known truth, for the demo, tests and benchmarks.
+
+``full_attitude`` spreads attitudes over the whole sphere (what a dual-axis table plan
+achieves); ``single_axis_sweep`` is the paper's turntable test: the sub stands vertical on
+the table and turns once about the azimuth axis (its own z axis), optionally with a magnet
+moved about in the room.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bench.samples import SampleSet
+from sim_drivers.physics import (
+    STANDARD_GRAVITY,
+    SensorErrors,
+    body_to_earth,
+    earth_field_ned,
+    gravity_ned,
+    random_rotations,
+    to_body,
+)
+
+Array = NDArray[np.float64]
+LAB_FIELD_UT = 52.84  # IGRF-14 at 35°N 113°E, 2025.5
+LAB_DIP_DEG = 53.83
+
+
+@dataclass
+class SyntheticSet:
+    """Samples plus everything the generator knows: truth, noise-free vectors."""
+
+    samples: SampleSet
+    truth: SensorErrors
+    field_uT: float
+    dip_deg: float
+    B_true: Array  # noise-free field in sensor axes, N×3 (µT)
+    G_true: Array  # noise-free gravity in sensor axes, N×3 (m/s²)
+    rotation_axis: Array | None = None  # sensor-axis unit vector for single-axis data
+    disturbed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+
+
+def _measure(C_be: Array, truth: SensorErrors, field_uT: float, dip_deg: float,
+             rng: np.random.Generator, disturbance_uT: Array | None = None
+             ) -> tuple[Array, Array, Array, Array]:
+    B = to_body(C_be, earth_field_ned(field_uT, dip_deg))
+    G = to_body(C_be, gravity_ned(STANDARD_GRAVITY))
+    B_seen = B if disturbance_uT is None else B + disturbance_uT
+    m = truth.raw_from_field(B_seen) + rng.normal(0.0, truth.mag_noise_uT, B.shape)
+    g = G + rng.normal(0.0, truth.accel_noise_ms2, G.shape)
+    return B, G, m, g
+
+
+def full_attitude(n: int = 1200, seed: int = 0, truth: SensorErrors | None = None,
+                  field_uT: float = LAB_FIELD_UT, dip_deg: float = LAB_DIP_DEG,
+                  rate_hz: float = 20.0) -> SyntheticSet:
+    """n samples at attitudes spread uniformly over SO(3)."""
+    rng = np.random.default_rng(seed)
+    truth = truth or SensorErrors()
+    C = random_rotations(n, rng)
+    B, G, m, g = _measure(C, truth, field_uT, dip_deg, rng)
+    t = np.arange(n) / rate_hz
+    return SyntheticSet(SampleSet(t, g, m), truth, field_uT, dip_deg, B, G,
+                        disturbed=np.zeros(n, bool))
+
+
+def _dipole_field(moment_Am2: Array, r_m: Array) -> Array:
+    """Field of a point dipole (µT) at offsets r (N×3, metres)."""
+    mu0_4pi = 1e-7
+    d = np.linalg.norm(r_m, axis=1, keepdims=True)
+    r_hat = r_m / d
+    B_T = mu0_4pi * (3 * r_hat * (r_hat @ moment_Am2)[:, None] - moment_Am2) / d**3
+    return B_T * 1e6
+
+
+def single_axis_sweep(n: int = 1200, seed: int = 0, truth: SensorErrors | None = None,
+                      field_uT: float = LAB_FIELD_UT, dip_deg: float = LAB_DIP_DEG,
+                      rate_deg_s: float = 6.0, magnet_moves: int = 0,
+                      magnet_fraction: float = 0.15, inclination_deg: float = 0.0
+                      ) -> SyntheticSet:
+    """One revolution about the azimuth axis, sampled n times (the paper's 6°/s test).
+
+    The sub stands vertical (z down) and turns about its own z axis.  With
+    ``magnet_moves > 0`` a magnet in the room is brought near during that many stretches
+    covering ``magnet_fraction`` of the sweep in all: disturbed samples, not calibratable.
+    """
+    rng = np.random.default_rng(seed)
+    truth = truth or SensorErrors()
+    azimuth = np.linspace(0.0, 360.0, n, endpoint=False)
+    C = body_to_earth(np.full(n, inclination_deg), azimuth, np.zeros(n))
+    disturbance = np.zeros((n, 3))
+    disturbed = np.zeros(n, bool)
+    if magnet_moves:
+        span = max(1, int(n * magnet_fraction / magnet_moves))
+        starts = rng.choice(np.arange(0, n - span, span), size=magnet_moves, replace=False)
+        for s in starts:
+            idx = np.arange(s, s + span)
+            moment = rng.normal(0.0, 1.0, 3)
+            moment *= 0.5 / np.linalg.norm(moment)  # 0.5 A·m², a small ferrite magnet
+            pos = rng.normal(0.0, 1.0, 3)
+            pos *= 0.25 / np.linalg.norm(pos)  # 25 cm away, in the room frame
+            r_body = np.einsum("nji,j->ni", C[idx], -pos)
+            moment_body = np.einsum("nji,j->ni", C[idx], moment)
+            disturbance[idx] = np.array([_dipole_field(mb, rb[None])[0]
+                                         for mb, rb in zip(moment_body, r_body, strict=True)])
+            disturbed[idx] = True
+    B, G, m, g = _measure(C, truth, field_uT, dip_deg, rng, disturbance)
+    t = azimuth / rate_deg_s
+    samples = SampleSet(t, g, m, outer_deg=azimuth, inner_deg=np.zeros(n))
+    return SyntheticSet(samples, truth, field_uT, dip_deg, B, G,
+                        rotation_axis=np.array([0.0, 0.0, 1.0]), disturbed=disturbed)
