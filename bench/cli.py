@@ -1,5 +1,128 @@
-"""Command-line interface (placeholder, filled below)."""
+"""The ``magbench`` command line.  User mistakes become one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from bench import __version__
+from bench.errors import UserInputError
+
+EXIT_USAGE = 2
 
 
-def main() -> int:
+def _date(text: str) -> dt.date:
+    try:
+        return dt.date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a date; use YYYY-MM-DD") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="magbench", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"magbench {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    cal = sub.add_parser("calibrate", help="solve K and b from a samples CSV")
+    cal.add_argument("samples", metavar="SAMPLES.csv", type=Path)
+    cal.add_argument("--method", choices=("pso", "so", "iso", "lm", "auto"), default="auto")
+    cal.add_argument("--field", type=float, metavar="UT", help="site survey total field (µT)")
+    cal.add_argument("--dip", type=float, metavar="DEG", help="site survey dip (deg)")
+    cal.add_argument("--lat", type=float, metavar="DEG", help="latitude for the field model")
+    cal.add_argument("--lon", type=float, metavar="DEG", help="longitude for the field model")
+    cal.add_argument("--alt", type=float, metavar="M", default=0.0, help="altitude (m)")
+    cal.add_argument("--date", type=_date, metavar="YYYY-MM-DD", help="date for the model")
+    cal.add_argument("--seed", type=int, metavar="N")
+    cal.add_argument("--population", type=int, default=20, metavar="N")
+    cal.add_argument("--iterations", type=int, default=600, metavar="N")
+    cal.add_argument("--robust", choices=("soft_l1", "huber", "cauchy"),
+                     help="robust loss for --method lm")
+    cal.add_argument("--json", type=Path, metavar="OUT", help="write the result as JSON")
+    cal.set_defaults(func=cmd_calibrate)
+
+    demo = sub.add_parser("demo", help="run every method on generated data and compare")
+    demo.add_argument("--seed", type=int, default=0, metavar="N")
+    demo.add_argument("--iterations", type=int, default=600, metavar="N")
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from bench.calibration import calibrate
+    from bench.geomag import resolve_reference
+    from bench.samples import load_csv
+
+    if args.json is not None and not args.json.parent.is_dir():
+        raise UserInputError(f"--json {args.json}: folder {args.json.parent} does not exist; "
+                             "create it or choose another path")
+    samples = load_csv(args.samples)
+    ref = resolve_reference(field_uT=args.field, dip_deg=args.dip, lat_deg=args.lat,
+                            lon_deg=args.lon, alt_m=args.alt, when=args.date)
+    result = calibrate(samples, args.method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
+                       seed=args.seed, population=args.population, iterations=args.iterations,
+                       robust_loss=args.robust)
+    print(format_summary(args.samples, len(samples), ref.source, result))
+    if args.json is not None:
+        doc = result.to_json()
+        doc["reference_source"] = ref.source
+        doc["declination_deg"] = ref.declination_deg
+        write_json_atomic(args.json, doc)
+        print(f"wrote {args.json}")
     return 0
+
+
+def format_summary(path: Path, n: int, source: str, result) -> str:
+    m = result.metrics
+    obs = result.observability
+    verdict = "all 12 parameters identified" if obs.identifiable else "NOT identifiable"
+    K = np.array2string(result.K, precision=6, suppress_small=True, prefix="  K = ")
+    lines = [
+        f"{path}: {n} samples, method {result.method} ({result.model} model)",
+        f"reference: {result.field_ref_uT:.3f} µT, dip {result.dip_ref_deg:.3f}° — {source}",
+        f"  K = {K}",
+        "  b = " + np.array2string(result.b, precision=4, suppress_small=True) + " µT",
+        f"field error: rms {m['field_error_rms_uT']:.4f} µT, max {m['field_error_max_uT']:.4f}"
+        f" µT; dip error rms {m['dip_error_rms_deg']:.4f}°",
+        f"observability: {verdict} (rank {obs.rank}/12, condition {obs.condition:.3g})",
+    ]
+    lines += [f"  - {msg}" for msg in obs.unobservable]
+    lines += [f"note: {note}" for note in result.notes]
+    lines.append(f"solver time {result.runtime_s * 1e3:.1f} ms, {result.evaluations} evaluations")
+    return "\n".join(lines)
+
+
+def write_json_atomic(path: Path, doc: dict) -> None:
+    """Write to a temporary name, then rename: a reader never sees half a file."""
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from bench.demo import run_demo
+
+    print(run_demo(seed=args.seed, iterations=args.iterations))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UserInputError as exc:
+        print(f"magbench: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("magbench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -11,6 +11,7 @@ conversions happen here and nowhere else.
 from __future__ import annotations
 
 import datetime as dt
+import numbers
 from dataclasses import dataclass
 from functools import cache
 
@@ -62,7 +63,7 @@ def decimal_year(when: dt.date | float | None = None) -> float:
         when = _today()
     if isinstance(when, bool):
         raise TypeError("when must be a date, a decimal year or None, not a bool")
-    if isinstance(when, int | float):
+    if isinstance(when, numbers.Real):
         return float(when)
     if isinstance(when, dt.datetime):
         start = dt.datetime(when.year, 1, 1, tzinfo=when.tzinfo)
@@ -74,14 +75,12 @@ def decimal_year(when: dt.date | float | None = None) -> float:
     raise TypeError(f"when must be a date, a decimal year or None, not {type(when).__name__}")
 
 
-def _when_text(when: dt.date | float | None, year: float) -> str:
+def _when_text(when: dt.date | float) -> str:
     if isinstance(when, dt.datetime):
         return when.isoformat(sep=" ", timespec="minutes")
     if isinstance(when, dt.date):
         return when.isoformat()
-    if when is None:
-        return _today().isoformat()
-    return f"{year:.3f}"
+    return f"{decimal_year(when):.3f}"
 
 
 def _place_text(lat_deg: float, lon_deg: float, alt_m: float) -> str:
@@ -113,8 +112,9 @@ def _evaluate(lat_deg: float, lon_deg: float, alt_m: float, when: dt.date | floa
               fix: str, place_note: str = "") -> ReferenceField:
     """The model at a place and date; ``fix`` is what the user is told if the date is out."""
     _check_location(lat_deg, lon_deg, alt_m)
+    when = _today() if when is None else when
     year = decimal_year(when)
-    when_text = _when_text(when, year)
+    when_text = _when_text(when)
     _check_date(year, when_text, fix)
     r = _geomag().calculate(glat=lat_deg, glon=lon_deg, alt=alt_m / 1000.0, time=year)
     place = _place_text(lat_deg, lon_deg, alt_m) + place_note
@@ -206,8 +206,9 @@ def _site_survey(field_uT: float, dip_deg: float, declination_deg: float | None,
         lat, lon, _ = _location(lat_deg, lon_deg)
         model = _evaluate(lat, lon, alt_m, when, "give the declination with --declination")
         decl, how = model.declination_deg, f"declination from {model.source}"
+    survey = f"site survey ({field_uT:.3f} µT, dip {dip_deg:.2f}°)"
     return ReferenceField(total_uT=float(field_uT), dip_deg=float(dip_deg),
-                          declination_deg=decl, source=f"site survey; {how}")
+                          declination_deg=decl, source=f"{survey}; {how}")
 
 
 __all__ = ["LAB_LAT_DEG", "LAB_LON_DEG", "ReferenceField", "decimal_year", "model_field",
