@@ -61,12 +61,21 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.json is not None and not args.json.parent.is_dir():
         raise UserInputError(f"--json {args.json}: folder {args.json.parent} does not exist; "
                              "create it or choose another path")
+    if args.json is not None and args.json.is_dir():
+        raise UserInputError(f"--json {args.json} is a folder; give a file name, e.g. "
+                             f"{args.json / 'result.json'}")
     samples = load_csv(args.samples)
     ref = resolve_reference(field_uT=args.field, dip_deg=args.dip, lat_deg=args.lat,
                             lon_deg=args.lon, alt_m=args.alt, when=args.date)
-    result = calibrate(samples, args.method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
-                       seed=args.seed, population=args.population, iterations=args.iterations,
-                       robust_loss=args.robust)
+    try:
+        result = calibrate(samples, args.method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
+                           seed=args.seed, population=args.population,
+                           iterations=args.iterations, robust_loss=args.robust)
+    except np.linalg.LinAlgError as exc:
+        raise UserInputError(
+            f"{args.method}: the solver broke down on these data ({exc}); the readings do not "
+            "determine the model — record more attitudes or check the mx,my,mz columns"
+        ) from None
     print(format_summary(args.samples, len(samples), ref.source, result))
     if args.json is not None:
         doc = result.to_json()
@@ -100,8 +109,13 @@ def format_summary(path: Path, n: int, source: str, result) -> str:
 def write_json_atomic(path: Path, doc: dict) -> None:
     """Write to a temporary name, then rename: a reader never sees half a file."""
     tmp = path.with_name(path.name + ".part")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise UserInputError(f"--json {path}: cannot write it ({exc.strerror or exc}); "
+                             "choose another path") from None
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -52,7 +52,24 @@ def check_units(samples: SampleSet, source: str = "samples") -> None:
         raise UserInputError(
             f"{source}: only {len(samples)} samples; a calibration needs at least "
             f"{MIN_SAMPLES} (12 parameters), record a longer run")
+    fixed = [name for name, spread in zip(("mx", "my", "mz"), np.ptp(samples.m, axis=0),
+                                          strict=True) if spread == 0]
+    if len(fixed) == 3:
+        raise UserInputError(
+            f"{source}: all magnetometer readings are the same ({_triple(samples.m[0])}); "
+            "the sensor must turn through many attitudes while recording — check that it is "
+            "connected and that mx,my,mz hold its readings")
+    if len(fixed) == 2:
+        raise UserInputError(
+            f"{source}: {fixed[0]} and {fixed[1]} have the same value in every row, so the "
+            "magnetometer readings lie on a line; check those sensor axes and columns")
     m_med = float(np.median(np.linalg.norm(samples.m, axis=1)))
+    if m_med < 5.0:
+        hint = (" — that looks like gauss; multiply by 100" if 0.1 < m_med < 1.0 else
+                " — that looks like tesla; multiply by 1e6" if 1e-5 < m_med < 1e-4 else "")
+        raise UserInputError(
+            f"{source}: magnetometer readings are about {m_med:.3g}{hint}; give mx,my,mz in "
+            "µT (Earth's field is 20–70 µT)")
     if m_med > 2000.0:
         raise UserInputError(
             f"{source}: magnetometer readings are about {m_med:.0f} — that looks like nT; "
@@ -65,6 +82,10 @@ def check_units(samples: SampleSet, source: str = "samples") -> None:
             "give gx,gy,gz in m/s² (about 9.81)")
 
 
+def _triple(v: NDArray[np.float64]) -> str:
+    return ", ".join(f"{x:g}" for x in v)
+
+
 def load_csv(path: str | Path) -> SampleSet:
     """Read and validate a samples CSV; every problem raises one clear UserInputError."""
     path = Path(path)
@@ -74,18 +95,21 @@ def load_csv(path: str | Path) -> SampleSet:
         raise UserInputError(f"{path}: no such file; give the path of a samples CSV") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise UserInputError(f"{path}: cannot read it ({exc}); give a UTF-8 CSV file") from None
-    rows = list(csv.reader(line for line in text.splitlines() if line.strip()))
-    if not rows:
+    # Blank lines are skipped, but each row keeps its line number in the file, so that an
+    # error points at the right line.
+    reader = csv.reader(text.splitlines())
+    numbered = [(reader.line_num, row) for row in reader if "".join(row).strip()
+                or len(row) > 1]
+    if not numbered:
         raise UserInputError(f"{path}: the file is empty; {FORMAT_HINT}")
-    header = [h.strip() for h in rows[0]]
+    header = [h.strip() for h in numbered[0][1]]
     _check_header(path, header)
-    if len(rows) == 1:
+    if len(numbered) == 1:
         raise UserInputError(f"{path}: a header but no samples; record some data first")
     wanted = [c for c in REQUIRED + OPTIONAL if c in header]
     index = {c: header.index(c) for c in wanted}
-    values = np.empty((len(rows) - 1, len(wanted)))
-    for r, row in enumerate(rows[1:]):
-        line = r + 2
+    values = np.empty((len(numbered) - 1, len(wanted)))
+    for r, (line, row) in enumerate(numbered[1:]):
         if len(row) != len(header):
             raise UserInputError(
                 f"{path}: line {line} has {len(row)} cells, the header has {len(header)}; "

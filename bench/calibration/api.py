@@ -9,26 +9,26 @@ disturbed stretches, and a global ISO search only if the local solver fails).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from bench.calibration import lm as classical
+from bench.calibration.disturbance import axial_residual, flag_disturbed
 from bench.calibration.metrics import disturbed_stretches, field_metrics
 from bench.calibration.objective import PaperObjective
 from bench.calibration.observability import Observability, assess, rotation_axis
 from bench.calibration.optimizers import OPTIMIZERS
 from bench.calibration.params import pack, paper_bounds, unpack
-from bench.calibration.reduced import fit_planar
+from bench.calibration.reduced import fit_planar, plane_basis
 from bench.calibration.residuals import FieldResiduals
 from bench.errors import UserInputError
 from bench.samples import SampleSet
 
 Array = NDArray[np.float64]
 METHODS = ("pso", "so", "iso", "lm", "auto")
-OUTLIER_SIGMAS = 5.0
-OUTLIER_FRACTION = 0.005
 GROSS_FIELD_ERROR_UT = 5.0
 
 
@@ -102,7 +102,7 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
         raise UserInputError(
             f"{method}: the solution K cannot be inverted; the data do not determine the "
             "model — record more attitudes or try --method auto")
-    observability = assess(residuals, theta)
+    observability = assess(residuals, theta, noise_uT=data_noise(samples, residuals))
     if model == "planar":
         notes.append("fitted the identifiable sub-model: in-plane offset and 2×2 shape; "
                      "axial offset and scale held at prior values")
@@ -117,20 +117,21 @@ def _auto(samples: SampleSet, residuals: FieldResiduals, field_uT: float, dip_de
     g, m = samples.g, samples.m
     axis = rotation_axis(m)
     if axis is not None:
-        theta, evaluations, r = fit_planar(g, m, axis, field_uT, dip_deg)
-        flagged = _outliers(r)
-        if flagged is not None:
-            theta, more, _ = fit_planar(g, m, axis, field_uT, dip_deg, loss="cauchy",
-                                        f_scale=classical.robust_scale(r))
-            evaluations += more
-            _note_disturbed(samples, flagged, notes)
+        basis = plane_basis(axis)
+        axial = axial_residual(m, basis)
+
+        def planar(weights: Array | None) -> tuple[Array, int, list[Array]]:
+            theta, n, r = fit_planar(g, m, axis, field_uT, dip_deg, weights=weights)
+            return theta, n, [r, axial]
+
+        theta, evaluations = _reweighted(planar, samples, notes)
         return theta, evaluations, "planar", None
 
     theta0, start = classical.start_point(g, m, field_uT, dip_deg)
     fit = classical.fit_lm(residuals, theta0, start=start)
     evaluations = fit.evaluations
     history = None
-    if not _local_fit_ok(fit, residuals, samples, field_uT, dip_deg):
+    if not _local_fit_ok(fit, residuals):
         objective = PaperObjective(g, m, field_uT, dip_deg)
         lb, ub = paper_bounds()
         opt = OPTIMIZERS["iso"](objective, lb, ub, population=population,
@@ -140,31 +141,53 @@ def _auto(samples: SampleSet, residuals: FieldResiduals, field_uT: float, dip_de
         history = opt.history
         notes.append("the local solver failed; used an ISO global search, polished by LM")
         fit = polished
-    theta = fit.theta
-    mag, _ = residuals.raw(theta)
-    flagged = _outliers(mag)
-    if flagged is not None:
-        scale = classical.robust_scale(mag)
-        robust = classical.fit_lm(residuals, theta, loss="cauchy", f_scale=scale)
-        evaluations += robust.evaluations
-        theta = robust.theta
-        _note_disturbed(samples, flagged, notes)
+
+    def full(weights: Array | None) -> tuple[Array, int, list[Array]]:
+        weighted = FieldResiduals(g, m, field_uT, dip_deg, weights=weights)
+        refit = fit if weights is None else classical.fit_lm(weighted, fit.theta)
+        return refit.theta, refit.evaluations, list(residuals.raw(refit.theta))
+
+    theta, more = _reweighted(full, samples, notes)
+    evaluations += more
     return theta, evaluations, "full", history
 
 
-def _local_fit_ok(fit: classical.LMFit, residuals: FieldResiduals, samples: SampleSet,
-                  field_uT: float, dip_deg: float) -> bool:
+def data_noise(samples: SampleSet, residuals: FieldResiduals) -> float:
+    """The data's own noise (µT): robust spread of the residuals of the best fit the data
+    allow (the classical fit, or the in-plane fit for single-axis data)."""
+    g, m = samples.g, samples.m
+    axis = rotation_axis(m)
+    if axis is not None:
+        _, _, r = fit_planar(g, m, axis, residuals.field_uT, residuals.dip_deg)
+    else:
+        theta0, start = classical.start_point(g, m, residuals.field_uT, residuals.dip_deg)
+        r, _ = residuals.raw(classical.fit_lm(residuals, theta0, start=start).theta)
+    return 1.4826 * float(np.median(np.abs(r - np.median(r))))
+
+
+def _reweighted(fit: Callable[[Array | None], tuple[Array, int, list[Array]]],
+                samples: SampleSet, notes: list[str], passes: int = 3) -> tuple[Array, int]:
+    """Fit, flag disturbed stretches in the residuals, refit without them; repeat until
+    the flags settle (a disturbed first fit hides part of the disturbance)."""
+    theta, evaluations, channels = fit(None)
+    flagged = np.zeros(len(samples), bool)
+    for _ in range(passes):
+        new = flag_disturbed(channels)
+        if new is None or not np.any(new & ~flagged):
+            break
+        flagged |= new
+        theta, n, channels = fit((~flagged).astype(float))
+        evaluations += n
+    if flagged.any():
+        _note_disturbed(samples, flagged, notes)
+    return theta, evaluations
+
+
+def _local_fit_ok(fit: classical.LMFit, residuals: FieldResiduals) -> bool:
     if not fit.success or fit.start != "ellipsoid":
         return False
     mag, _ = residuals.raw(fit.theta)
     return bool(np.median(np.abs(mag)) < GROSS_FIELD_ERROR_UT)
-
-
-def _outliers(r: Array) -> NDArray[np.bool_] | None:
-    """Samples whose residual is far outside the MAD noise, if there are enough of them."""
-    sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3)
-    flagged = np.abs(r - np.median(r)) > OUTLIER_SIGMAS * sigma
-    return flagged if flagged.mean() > OUTLIER_FRACTION and flagged.sum() >= 3 else None
 
 
 def _note_disturbed(samples: SampleSet, flagged: NDArray[np.bool_], notes: list[str]) -> None:
@@ -172,7 +195,7 @@ def _note_disturbed(samples: SampleSet, flagged: NDArray[np.bool_], notes: list[
     where = ", ".join(f"{a:.1f}–{b:.1f} s" for a, b, _ in runs[:6])
     more = f" and {len(runs) - 6} more" if len(runs) > 6 else ""
     notes.append(f"robust re-weighting: {int(flagged.sum())} samples in {len(runs)} disturbed "
-                 f"stretch(es) down-weighted ({where}{more})")
+                 f"stretch(es) left out of the fit ({where}{more})")
 
 
 __all__ = ["METHODS", "CalibrationResult", "calibrate", "pack"]

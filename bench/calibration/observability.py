@@ -22,6 +22,7 @@ Array = NDArray[np.float64]
 K_TOLERANCE = 0.01
 B_TOLERANCE_UT = 0.5
 NOISE_FLOOR_UT = 0.01
+POOR_FIT_FACTOR = 5.0  # residuals this many times the noise: the solution is not a fit
 PLANAR_RATIO = 0.05  # smallest/largest spread of the readings below which they lie in a plane
 AXIS_NAMES = ("x", "y", "z")
 
@@ -35,16 +36,30 @@ class Observability:
     rotation_axis: Array | None = None  # sensor-axis unit vector when data are planar
 
     def to_dict(self) -> dict:
+        # JSON has no infinity: an exactly singular problem reports condition null.
+        condition = self.condition if np.isfinite(self.condition) else None
         return {"identifiable": self.identifiable, "rank": self.rank,
-                "condition": self.condition, "unobservable": list(self.unobservable)}
+                "condition": condition, "unobservable": list(self.unobservable)}
 
 
 def rotation_axis(m: Array) -> Array | None:
-    """The normal of the plane the readings lie in, if they do (single-axis rotation)."""
-    centred = m - m.mean(axis=0)
-    w, V = np.linalg.eigh(centred.T @ centred / len(m))
-    spread = np.sqrt(np.maximum(w, 0.0))
-    if spread[2] <= 0 or spread[0] / spread[2] >= PLANAR_RATIO:
+    """The normal of the plane the readings lie in, if they do (single-axis rotation).
+
+    Robust to a disturbed stretch (a magnet): the plane is refitted on the readings close
+    to it, and its thickness is measured by the MAD, not the standard deviation.
+    """
+    inliers = np.ones(len(m), bool)
+    for _ in range(3):
+        centre = np.median(m[inliers], axis=0)
+        centred = m[inliers] - centre
+        w, V = np.linalg.eigh(centred.T @ centred / inliers.sum())
+        offset = (m - centre) @ V[:, 0]
+        thickness = 1.4826 * float(np.median(np.abs(offset[inliers])))
+        inliers = np.abs(offset) <= 5.0 * max(thickness, 1e-9)
+        if inliers.sum() < 10:
+            return None
+    width = float(np.sqrt(max(w[2], 0.0)))
+    if width <= 0 or thickness / width >= PLANAR_RATIO:
         return None
     axis = V[:, 0]
     return axis if axis[np.argmax(np.abs(axis))] > 0 else -axis
@@ -57,18 +72,28 @@ def describe_axis(axis: Array) -> str:
     return "axis (" + ", ".join(f"{a:+.2f}" for a in axis) + ")"
 
 
-def assess(residuals: FieldResiduals, theta: Array) -> Observability:
+def assess(residuals: FieldResiduals, theta: Array, noise_uT: float | None = None
+           ) -> Observability:
+    """Observability of the model at ``theta``.
+
+    ``noise_uT`` is the data's own noise (from the best fit the data allow); without it
+    the residuals at ``theta`` stand in, which overstates the noise when ``theta`` is a
+    poor solution.
+    """
     J = residuals.jacobian(theta)
     scale = np.array([K_TOLERANCE] * 9 + [B_TOLERANCE_UT] * 3)
     s, Vt = _svd(J * scale)
-    r = residuals(theta)
-    sigma = max(float(np.sqrt(np.mean(r**2))), NOISE_FLOOR_UT)
+    residual_rms = float(np.sqrt(np.mean(residuals(theta) ** 2)))
+    sigma = max(noise_uT if noise_uT is not None else residual_rms, NOISE_FLOOR_UT)
     uncertainty = sigma / np.maximum(s, 1e-300)
     good = uncertainty <= 1.0
     rank = int(good.sum())
     condition = float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
     axis = rotation_axis(residuals.m)
     messages: list[str] = []
+    if residual_rms > POOR_FIT_FACTOR * sigma:
+        messages.append(f"the solution does not fit the data (residual rms {residual_rms:.3g} µT "
+                        f"against noise {sigma:.3g} µT): the search has not converged")
     if rank < 12:
         if axis is not None:
             messages.append(f"data rotate about one axis ({describe_axis(axis)}): "

@@ -79,21 +79,26 @@ def _conic_start(p: Array, radius: float) -> Array:
 
 def fit_planar(g: Array, m: Array, axis: Array, field_uT: float, dip_deg: float,
                prior_K: Array | None = None, prior_b: Array | None = None,
-               loss: str = "linear", f_scale: float = 1.0) -> tuple[Array, int, Array]:
-    """Fit the in-plane sub-model; returns (θ for the full model, evaluations, residuals)."""
+               weights: Array | None = None) -> tuple[Array, int, Array]:
+    """Fit the in-plane sub-model; returns (θ for the full model, evaluations, residuals).
+
+    ``weights`` (0 … 1 per sample) take disturbed samples out of the fit.
+    """
     prior_K = np.eye(3) if prior_K is None else np.asarray(prior_K, float)
     prior_b = np.zeros(3) if prior_b is None else np.asarray(prior_b, float)
     Q = plane_basis(axis)
     p = (m @ Q.T)[:, :2]
     radius = in_plane_radius(g, m, Q[2], field_uT, dip_deg, prior_K, prior_b)
 
+    sqrt_w = np.ones(len(m)) if weights is None else np.sqrt(weights)
+
     def residual(q: Array) -> Array:
         S = np.array([[q[0], q[1]], [q[1], q[2]]])
         return np.linalg.norm((p - q[3:]) @ S.T, axis=1) - radius
 
-    res = least_squares(residual, _conic_start(p, radius),
-                        method="lm" if loss == "linear" else "trf",
-                        loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=2000)
+    keep = sqrt_w > 0
+    res = least_squares(lambda q: residual(q) * sqrt_w, _conic_start(p[keep], radius),
+                        method="lm", x_scale="jac", max_nfev=2000)
     q = res.x
     K_rot = Q @ prior_K @ Q.T
     K_rot[:2, :2] = [[q[0], q[1]], [q[1], q[2]]]

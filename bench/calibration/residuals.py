@@ -20,6 +20,7 @@ class FieldResiduals:
         self.m = np.asarray(m, float)
         self.g_unit = g / np.linalg.norm(g, axis=1, keepdims=True)
         self.field_uT = float(field_uT)
+        self.dip_deg = float(dip_deg)
         self.dot_ref = self.field_uT * np.sin(np.radians(dip_deg))
         self.dot_weight = dot_weight
         self.set_weights(weights)

@@ -33,8 +33,7 @@ def expert_indices(fitness: Array, uniform: Array) -> Array:
     """
     order = np.argsort(fitness, kind="stable")
     better_count = np.searchsorted(fitness[order], fitness, side="left")
-    pick = np.floor(uniform * np.maximum(better_count, 1)).astype(int)
-    return order[np.minimum(pick, np.maximum(better_count - 1, 0))]
+    return order[(uniform * np.maximum(better_count, 1)).astype(int)]
 
 
 def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Array) -> Array:
