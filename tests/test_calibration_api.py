@@ -128,10 +128,6 @@ def test_to_json_of_a_planar_result():
     json.dumps(out, allow_nan=False)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known issue: assess() judges convergence by the full 12-parameter residual, which the "
-    "planar sub-model does not try to fit (axial scale and offset are held at the prior), "
-    "so a converged planar fit is reported as 'the search has not converged'"))
 def test_a_converged_planar_fit_is_not_reported_as_unconverged():
     sweep = single_axis_sweep(600, seed=1)
     res = run(sweep, "auto")

@@ -142,10 +142,6 @@ def test_two_sweeps_at_two_tilts_are_identifiable():
     assert k_err < 0.005 and b_err < 0.1
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known issue: the robust planarity test trims a short tilted sweep (10 % of the "
-    "samples) as if it were a magnet disturbance, so auto fits the planar sub-model and "
-    "leaves out the very attitudes that identify the full model (lm gets 0.05 % / 0.02 µT)"))
 def test_a_short_tilted_sweep_is_not_mistaken_for_a_disturbance():
     samples, flat = two_sweeps(900, 100)
     res = calibrate(samples, "auto", field_uT=flat.field_uT, dip_deg=flat.dip_deg)

@@ -94,15 +94,18 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
             notes.append("the ellipsoid fit failed; started from the mean reading")
         runtime = time.perf_counter() - start
     else:
-        theta, evaluations, model, history = _auto(samples, residuals, field_uT, dip_deg,
-                                                   seed, population, iterations, notes)
+        auto = _auto(samples, residuals, seed, population, iterations, notes)
+        theta, evaluations, model, history = auto.theta, auto.evaluations, auto.model, \
+            auto.history
         runtime = time.perf_counter() - start
     K, b = unpack(theta)
     if not np.all(np.isfinite(theta)) or abs(np.linalg.det(K)) < 1e-9:
         raise UserInputError(
             f"{method}: the solution K cannot be inverted; the data do not determine the "
             "model — record more attitudes or try --method auto")
-    observability = assess(residuals, theta, noise_uT=data_noise(samples, residuals))
+    noise = auto.noise_uT if method == "auto" else _auto(samples, residuals,
+                                                         global_search=False).noise_uT
+    observability = assess(residuals, theta, noise_uT=noise, judge_fit=model == "full")
     if model == "planar":
         notes.append("fitted the identifiable sub-model: in-plane offset and 2×2 shape; "
                      "axial offset and scale held at prior values")
@@ -111,27 +114,38 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
                              runtime, evaluations, seed, history, notes)
 
 
-def _auto(samples: SampleSet, residuals: FieldResiduals, field_uT: float, dip_deg: float,
-          seed: int | None, population: int, iterations: int, notes: list[str]
-          ) -> tuple[Array, int, str, Array | None]:
+@dataclass
+class _AutoFit:
+    theta: Array
+    evaluations: int
+    model: str
+    noise_uT: float  # robust spread of the fit's residuals on the samples it kept
+    history: Array | None = None
+
+
+def _auto(samples: SampleSet, residuals: FieldResiduals, seed: int | None = None,
+          population: int = 20, iterations: int = 600, notes: list[str] | None = None,
+          global_search: bool = True) -> _AutoFit:
+    """The lab's solution; also the data's own noise level for the observability check."""
     g, m = samples.g, samples.m
-    axis = rotation_axis(m)
+    field_uT, dip_deg = residuals.field_uT, residuals.dip_deg
+    notes = [] if notes is None else notes
+    axis = rotation_axis(m, g)
     if axis is not None:
-        basis = plane_basis(axis)
-        axial = axial_residual(m, basis)
+        axial = axial_residual(m, plane_basis(axis))
 
         def planar(weights: Array | None) -> tuple[Array, int, list[Array]]:
             theta, n, r = fit_planar(g, m, axis, field_uT, dip_deg, weights=weights)
             return theta, n, [r, axial]
 
-        theta, evaluations = _reweighted(planar, samples, notes)
-        return theta, evaluations, "planar", None
+        theta, evaluations, noise = _reweighted(planar, samples, notes)
+        return _AutoFit(theta, evaluations, "planar", noise)
 
     theta0, start = classical.start_point(g, m, field_uT, dip_deg)
     fit = classical.fit_lm(residuals, theta0, start=start)
     evaluations = fit.evaluations
     history = None
-    if not _local_fit_ok(fit, residuals):
+    if global_search and not _local_fit_ok(fit, residuals):
         objective = PaperObjective(g, m, field_uT, dip_deg)
         lb, ub = paper_bounds()
         opt = OPTIMIZERS["iso"](objective, lb, ub, population=population,
@@ -147,28 +161,19 @@ def _auto(samples: SampleSet, residuals: FieldResiduals, field_uT: float, dip_de
         refit = fit if weights is None else classical.fit_lm(weighted, fit.theta)
         return refit.theta, refit.evaluations, list(residuals.raw(refit.theta))
 
-    theta, more = _reweighted(full, samples, notes)
-    evaluations += more
-    return theta, evaluations, "full", history
-
-
-def data_noise(samples: SampleSet, residuals: FieldResiduals) -> float:
-    """The data's own noise (µT): robust spread of the residuals of the best fit the data
-    allow (the classical fit, or the in-plane fit for single-axis data)."""
-    g, m = samples.g, samples.m
-    axis = rotation_axis(m)
-    if axis is not None:
-        _, _, r = fit_planar(g, m, axis, residuals.field_uT, residuals.dip_deg)
-    else:
-        theta0, start = classical.start_point(g, m, residuals.field_uT, residuals.dip_deg)
-        r, _ = residuals.raw(classical.fit_lm(residuals, theta0, start=start).theta)
-    return 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    theta, more, noise = _reweighted(full, samples, notes)
+    return _AutoFit(theta, evaluations + more, "full", noise, history)
 
 
 def _reweighted(fit: Callable[[Array | None], tuple[Array, int, list[Array]]],
-                samples: SampleSet, notes: list[str], passes: int = 3) -> tuple[Array, int]:
+                samples: SampleSet, notes: list[str], passes: int = 3
+                ) -> tuple[Array, int, float]:
     """Fit, flag disturbed stretches in the residuals, refit without them; repeat until
-    the flags settle (a disturbed first fit hides part of the disturbance)."""
+    the flags settle (a disturbed first fit hides part of the disturbance).
+
+    Returns θ, the evaluations spent and the noise (µT) of the first residual channel on
+    the samples kept.
+    """
     theta, evaluations, channels = fit(None)
     flagged = np.zeros(len(samples), bool)
     for _ in range(passes):
@@ -180,7 +185,8 @@ def _reweighted(fit: Callable[[Array | None], tuple[Array, int, list[Array]]],
         evaluations += n
     if flagged.any():
         _note_disturbed(samples, flagged, notes)
-    return theta, evaluations
+    kept = channels[0][~flagged]
+    return theta, evaluations, 1.4826 * float(np.median(np.abs(kept - np.median(kept))))
 
 
 def _local_fit_ok(fit: classical.LMFit, residuals: FieldResiduals) -> bool:

@@ -97,6 +97,7 @@ class PaperObjective:
         in the benchmark: it is what a user of such a library would write.
         """
         pop = np.atleast_2d(np.asarray(population, float))
+        self.evaluations += len(pop)
         K, b = unpack(pop)
         B = np.tensordot(K, self._m_t, axes=([2], [0]))  # P×3×N
         B -= np.matmul(K, b[:, :, None])

@@ -24,6 +24,8 @@ B_TOLERANCE_UT = 0.5
 NOISE_FLOOR_UT = 0.01
 POOR_FIT_FACTOR = 5.0  # residuals this many times the noise: the solution is not a fit
 PLANAR_RATIO = 0.05  # smallest/largest spread of the readings below which they lie in a plane
+GRAVITY_AXIAL_TOLERANCE = 0.05  # ĝ·axis may wander this much (≈ 3°) on a single-axis rotation
+OFF_AXIS_FRACTION = 0.005
 AXIS_NAMES = ("x", "y", "z")
 
 
@@ -42,11 +44,14 @@ class Observability:
                 "condition": condition, "unobservable": list(self.unobservable)}
 
 
-def rotation_axis(m: Array) -> Array | None:
-    """The normal of the plane the readings lie in, if they do (single-axis rotation).
+def rotation_axis(m: Array, g: Array | None = None) -> Array | None:
+    """The axis the sensor turned about, if the data come from a single-axis rotation.
 
-    Robust to a disturbed stretch (a magnet): the plane is refitted on the readings close
-    to it, and its thickness is measured by the MAD, not the standard deviation.
+    The readings then lie in a plane whose normal is the axis.  Robust to a disturbed
+    stretch (a magnet): the plane is refitted on the readings close to it and its
+    thickness measured by the MAD.  A magnet does not move gravity, so with ``g`` given
+    the gravity component along the axis must also stay constant; a short stretch at
+    another tilt is then not mistaken for a disturbance.
     """
     inliers = np.ones(len(m), bool)
     for _ in range(3):
@@ -62,6 +67,11 @@ def rotation_axis(m: Array) -> Array | None:
     if width <= 0 or thickness / width >= PLANAR_RATIO:
         return None
     axis = V[:, 0]
+    if g is not None:
+        g_axial = (g / np.linalg.norm(g, axis=1, keepdims=True)) @ axis
+        off_axis = np.abs(g_axial - np.median(g_axial)) > GRAVITY_AXIAL_TOLERANCE
+        if off_axis.mean() > OFF_AXIS_FRACTION:
+            return None
     return axis if axis[np.argmax(np.abs(axis))] > 0 else -axis
 
 
@@ -72,13 +82,14 @@ def describe_axis(axis: Array) -> str:
     return "axis (" + ", ".join(f"{a:+.2f}" for a in axis) + ")"
 
 
-def assess(residuals: FieldResiduals, theta: Array, noise_uT: float | None = None
-           ) -> Observability:
-    """Observability of the model at ``theta``.
+def assess(residuals: FieldResiduals, theta: Array, noise_uT: float | None = None,
+           judge_fit: bool = True) -> Observability:
+    """Observability of the full model at ``theta``.
 
     ``noise_uT`` is the data's own noise (from the best fit the data allow); without it
     the residuals at ``theta`` stand in, which overstates the noise when ``theta`` is a
-    poor solution.
+    poor solution.  ``judge_fit`` says whether ``theta`` claims to fit all 12 parameters
+    (not so for the planar sub-model, whose axial part is held at the prior).
     """
     J = residuals.jacobian(theta)
     scale = np.array([K_TOLERANCE] * 9 + [B_TOLERANCE_UT] * 3)
@@ -89,9 +100,9 @@ def assess(residuals: FieldResiduals, theta: Array, noise_uT: float | None = Non
     good = uncertainty <= 1.0
     rank = int(good.sum())
     condition = float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
-    axis = rotation_axis(residuals.m)
+    axis = rotation_axis(residuals.m, residuals.g_unit)
     messages: list[str] = []
-    if residual_rms > POOR_FIT_FACTOR * sigma:
+    if judge_fit and residual_rms > POOR_FIT_FACTOR * sigma:
         messages.append(f"the solution does not fit the data (residual rms {residual_rms:.3g} µT "
                         f"against noise {sigma:.3g} µT): the search has not converged")
     if rank < 12:

@@ -42,7 +42,6 @@ from bench.calibration.optimizers.base import (
     PopulationObjective,
     clip_,
     expert_indices,
-    practice_step,
 )
 
 
@@ -89,71 +88,110 @@ def tent_opposition_init(objective: PopulationObjective, lb: Array, ub: Array, n
     return both[keep], f[keep], 2 * n
 
 
+@dataclass
+class _Draws:
+    """Every random number of a run, drawn up front: the loop only does the arithmetic
+    that depends on the population, which keeps an iteration to a few dozen array ops."""
+
+    explore: Array  # T×N×1 bool: r > 0.5 explores, else practises
+    signed_r: Array  # T×N: V·r of eq. 13–14
+    expert_u: Array  # T×N: uniform draw picking the expert
+    partner: Array  # T×N: index of the horizontal-crossover partner
+    horizontal_gain: Array  # T×N×D: ε1 + c1 where crossing (eq. 16 rearranged), else 1
+    vertical: Array  # T×N bool
+    m_dim: Array  # T×N
+    n_dim: Array  # T×N
+    eps2: Array  # T×N
+    weight_n: Array  # T×N: (I2 − ε2) or (1 − ε2)
+    practice_scale: Array  # T×N×D: eq. 9 as x·scale + shift
+    practice_shift: Array  # T×N×D
+
+
+def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Array,
+          options: ISOOptions) -> _Draws:
+    T, dim = iterations, len(lb)
+    u = rng.random((T, n, 12))
+    t = np.arange(1, T + 1, dtype=float)[:, None, None]
+    eps1 = rng.random((T, n, dim))
+    c1 = 2.0 * rng.random((T, n, dim)) - 1.0
+    crossing = (u[:, :, 5] < options.p_horizontal)[:, :, None]
+    r = rng.random((T, n, dim))
+    local = (u[:, :, 7] < 0.5)[:, :, None]
+    m_dim = (u[:, :, 8] * dim).astype(int)
+    eps2 = u[:, :, 10]
+    weight_n = (2.0 * u[:, :, 11] - 1.0 - eps2) if options.vertical == "paper" else 1.0 - eps2
+    return _Draws(
+        explore=(u[:, :, 0] > 0.5)[:, :, None],
+        signed_r=np.where(u[:, :, 2] < 0.5, -1.0, 1.0) * u[:, :, 1],
+        expert_u=u[:, :, 3],
+        partner=(np.arange(n) + 1 + (u[:, :, 4] * (n - 1)).astype(int)) % n,
+        horizontal_gain=np.where(crossing, eps1 + c1, 1.0),
+        vertical=u[:, :, 6] < options.p_vertical,
+        m_dim=m_dim,
+        n_dim=(m_dim + 1 + (u[:, :, 9] * (dim - 1)).astype(int)) % dim,
+        eps2=eps2,
+        weight_n=weight_n,
+        # x + (1 − 2r)/t·x  or  x + (lb + r(ub − lb))/t
+        practice_scale=np.where(local, 1.0 + (1.0 - 2.0 * r) / t, 1.0),
+        practice_shift=np.where(local, 0.0, (lb + r * (ub - lb)) / t),
+    )
+
+
 def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
         iterations: int = 600, seed: int | None = None,
         options: ISOOptions = ISOOptions()) -> OptimizerResult:
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    n, dim = population, len(lb)
+    n = population
     span = ub - lb
+    inv_span = 1.0 / span
     x, fx, evaluations = tent_opposition_init(objective, lb, ub, n, rng, options)
+    draws = _draw(rng, iterations, n, lb, ub, options)
     cap = np.inf if options.intensity_cap is None else options.intensity_cap
     rows = np.arange(n)
     successor = np.roll(rows, -1)
-    inv_span = 1.0 / span
-    vertical_paper = options.vertical == "paper"
+    ones = np.ones(len(lb))
     history = np.empty(iterations)
-    for t in range(1, iterations + 1):
-        u = rng.random((n, 3 * dim + 12))  # every uniform draw of this iteration
+    for k in range(iterations):
+        # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
+        # random strictly better members, E_prey the best.
         best = int(np.argmin(fx))
-        # (b) adaptive skill intensity and the exploration move (eqs. 13–15).
+        experts = expert_indices(fx, draws.expert_u[k])
         z = (x - lb) * inv_span
         dz = z[successor] - z
         dp = z[best] - z
-        dist_sq = np.einsum("ij,ij->i", dp, dp)
-        np.maximum(dist_sq, options.distance_floor, out=dist_sq)
-        intensity = u[:, 1] * np.einsum("ij,ij->i", dz, dz) / (4.0 * np.pi * dist_sq)
+        dist_sq = np.maximum((dp * dp) @ ones, options.distance_floor)
+        intensity = draws.signed_r[k] * ((dz * dz) @ ones) / (4.0 * np.pi * dist_sq)
         np.minimum(intensity, cap, out=intensity)
-        intensity[u[:, 2] < 0.5] *= -1.0  # V = ±1
-        cand = x[expert_indices(fx, u[:, 3])] + intensity[:, None] * x[best]
+        np.maximum(intensity, -cap, out=intensity)
+        cand = x[experts] + intensity[:, None] * x[best]
         # (c) skill crossover: horizontal with a random other member (eq. 16) ...
-        partner = x[(rows + 1 + (u[:, 4] * (n - 1)).astype(int)) % n]
-        eps1 = u[:, 12:12 + dim]
-        c1 = 2.0 * u[:, 12 + dim:12 + 2 * dim] - 1.0
-        crossed = eps1 * cand + (1.0 - eps1) * partner + c1 * (cand - partner)
-        cand = np.where((u[:, 5] < options.p_horizontal)[:, None], crossed, cand)
+        partner = x[draws.partner[k]]
+        cand = partner + draws.horizontal_gain[k] * (cand - partner)
         # ... and vertical between two dimensions of the same member (eq. 17).
-        vertical = u[:, 6] < options.p_vertical
-        if vertical.any():
-            _vertical_crossover(cand, lb, span, vertical, u[:, 8:12], vertical_paper)
+        _vertical_crossover(cand, lb, span, inv_span, rows, draws, k)
         # Members with r ≤ 0.5 practise instead (eq. 9).
-        practice = practice_step(x, t, lb, ub, u[:, 12 + 2 * dim:], u[:, 7] < 0.5)
-        cand = clip_(np.where((u[:, 0] > 0.5)[:, None], cand, practice), lb, ub)
+        practice = x * draws.practice_scale[k] + draws.practice_shift[k]
+        cand = clip_(np.where(draws.explore[k], cand, practice), lb, ub)
         fc = objective(cand)
         better = fc < fx
         x[better] = cand[better]
         fx[better] = fc[better]
         evaluations += n
-        history[t - 1] = fx.min()
+        history[k] = fx.min()
     best = int(np.argmin(fx))
     return OptimizerResult("iso", x[best].copy(), float(fx[best]), history, evaluations,
                            time.perf_counter() - start, seed)
 
 
-def _vertical_crossover(cand: Array, lb: Array, span: Array, chosen: Array, u: Array,
-                        paper_form: bool) -> None:
-    """Eq. 17 in place on the chosen rows: dimension m takes a blend with dimension n.
-
-    ``u`` holds four U[0, 1) draws per row: the two dimensions, ε2 and I2.
-    """
-    dim = cand.shape[1]
-    rows = np.flatnonzero(chosen)
-    u = u[rows]
-    m_dim = (u[:, 0] * dim).astype(int)
-    n_dim = (m_dim + 1 + (u[:, 1] * (dim - 1)).astype(int)) % dim
-    eps2 = u[:, 2]
-    weight_n = (2.0 * u[:, 3] - 1.0 - eps2) if paper_form else (1.0 - eps2)
-    zm = (cand[rows, m_dim] - lb[m_dim]) / span[m_dim]
-    zn = (cand[rows, n_dim] - lb[n_dim]) / span[n_dim]
-    blended = np.clip(eps2 * zm + weight_n * zn, 0.0, 1.0)
-    cand[rows, m_dim] = lb[m_dim] + blended * span[m_dim]
+def _vertical_crossover(cand: Array, lb: Array, span: Array, inv_span: Array, rows: Array,
+                        draws: _Draws, k: int) -> None:
+    """Eq. 17 in place: on the chosen rows dimension m takes a blend with dimension n,
+    computed on dimensions normalised to [0, 1]."""
+    m_dim, n_dim = draws.m_dim[k], draws.n_dim[k]
+    lb_m, span_m = lb[m_dim], span[m_dim]
+    xm = cand[rows, m_dim]
+    blended = (draws.eps2[k] * (xm - lb_m) / span_m
+               + draws.weight_n[k] * (cand[rows, n_dim] - lb[n_dim]) * inv_span[n_dim])
+    np.minimum(np.maximum(blended, 0.0, out=blended), 1.0, out=blended)
+    cand[rows, m_dim] = np.where(draws.vertical[k], lb_m + blended * span_m, xm)
