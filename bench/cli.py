@@ -46,6 +46,18 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--json", type=Path, metavar="OUT", help="write the result as JSON")
     cal.set_defaults(func=cmd_calibrate)
 
+    sim = sub.add_parser("sim", help="run the simulated bench (Modbus turntable + serial sub)")
+    sim.add_argument("--modbus-port", type=int, default=None, metavar="N",
+                     help="TCP port of the turntable (default 5020; 0 picks a free one)")
+    sim.add_argument("--speed", type=float, default=None, metavar="X",
+                     help="simulated seconds per wall second (default 1, or the scenario's)")
+    sim.add_argument("--seed", type=int, default=None, metavar="N")
+    sim.add_argument("--scenario", type=Path, metavar="FILE.toml",
+                     help="true sensor errors, magnets, noise, mounting and faults")
+    sim.add_argument("--rtu", action="store_true",
+                     help="also serve the turntable over Modbus RTU on a serial device")
+    sim.set_defaults(func=cmd_sim)
+
     demo = sub.add_parser("demo", help="run every method on generated data and compare")
     demo.add_argument("--seed", type=int, default=0, metavar="N")
     demo.add_argument("--iterations", type=int, default=600, metavar="N")
@@ -116,6 +128,40 @@ def write_json_atomic(path: Path, doc: dict) -> None:
         tmp.unlink(missing_ok=True)
         raise UserInputError(f"--json {path}: cannot write it ({exc.strerror or exc}); "
                              "choose another path") from None
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    import dataclasses
+    import threading
+
+    from sim_drivers.bench import DEFAULT_MODBUS_PORT, SimulatedBench
+    from sim_drivers.scenario import Scenario, load_scenario
+
+    scenario = load_scenario(args.scenario) if args.scenario else Scenario()
+    if args.seed is not None:
+        scenario = dataclasses.replace(scenario, seed=args.seed)
+    if args.speed is not None and args.speed <= 0:
+        raise UserInputError(f"--speed {args.speed}: give a positive factor (1 = real time)")
+    port = DEFAULT_MODBUS_PORT if args.modbus_port is None else args.modbus_port
+    if not 0 <= port <= 65535:
+        raise UserInputError(f"--modbus-port {port}: give a TCP port 0–65535 (0: any free)")
+    bench = SimulatedBench(scenario, speed=args.speed, modbus_port=port, rtu=args.rtu)
+    addr = bench.start()
+    try:
+        ref = bench.physics.reference
+        print(f"turntable: Modbus TCP {addr.modbus_host}:{addr.modbus_port} (device id 1)")
+        if addr.rtu_port:
+            print(f"turntable: Modbus RTU {addr.rtu_port} (19200 8N1, device id 1)")
+        print(f"sensor sub: {addr.sensor_port} (115200 8N1)")
+        print(f"speed ×{bench.clock.speed:g}, seed {scenario.seed}; field {ref.total_uT:.3f} µT, "
+              f"dip {ref.dip_deg:.2f}° ({ref.source})")
+        print("running until Ctrl-C", flush=True)
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        print("stopping", flush=True)
+    finally:
+        bench.close()
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -1,0 +1,107 @@
+"""The whole simulated bench in one object: clock, turntable (Modbus) and sensor sub (pty).
+
+The turntable's Modbus server runs on its own event loop in a background thread, as a
+device would; the sensor sub runs its own threads.  Both read one SimClock, and the sub
+takes its attitude from the turntable's motion model.  Used by ``magbench sim``, by the
+tests and by the demo; drivers talk to it only through Modbus and the serial line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from bench.errors import UserInputError
+from sim_drivers.clock import SimClock
+from sim_drivers.motion import MotionModel
+from sim_drivers.scenario import Scenario
+from sim_drivers.sensor_sub import SensorSubSimulator
+from sim_drivers.turntable_server import TurntableSimulator
+
+T = TypeVar("T")
+HOST = "127.0.0.1"
+DEFAULT_MODBUS_PORT = 5020
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class BenchAddresses:
+    modbus_host: str
+    modbus_port: int
+    sensor_port: str  # the sub's serial device path
+    rtu_port: str | None = None  # the turntable over RTU on a serial device, if asked for
+
+
+class SimulatedBench:
+    """Start with ``start()`` (or ``with``); everything stops on ``close()``."""
+
+    def __init__(self, scenario: Scenario | None = None, *, speed: float | None = None,
+                 modbus_port: int = 0, rtu: bool = False) -> None:
+        self.scenario = scenario or Scenario()
+        self.clock = SimClock(self.scenario.speed if speed is None else speed)
+        self.motion = MotionModel(self.clock)
+        self._modbus_port = modbus_port
+        self._rtu = rtu
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="sim-modbus",
+                                        daemon=True)
+        self.turntable = TurntableSimulator(self.clock, self.motion)
+        sc = self.scenario
+        self.physics = sc.physics()
+        self.sensor = SensorSubSimulator(
+            self.clock, self.motion, self.physics, rate_hz=sc.rate_hz, seed=sc.seed,
+            autostart=sc.autostart, drop_probability=sc.drop_probability,
+            corrupt_probability=sc.corrupt_probability)
+        self.addresses: BenchAddresses | None = None
+
+    def start(self) -> BenchAddresses:
+        self._thread.start()
+        try:
+            port = self._run(self.turntable.start_tcp(HOST, self._modbus_port))
+        except OSError as exc:
+            self.close()
+            raise UserInputError(f"cannot serve Modbus on {HOST}:{self._modbus_port} ({exc}); "
+                                 "choose another --modbus-port") from None
+        rtu_path = self._run(self.turntable.start_rtu_pty()) if self._rtu else None
+        sensor_path = self.sensor.start()
+        if self.scenario.stuck_axis is not None:
+            self.sensor.stick_axis(_AXES[self.scenario.stuck_axis])
+        self.addresses = BenchAddresses(HOST, port, sensor_path, rtu_path)
+        return self.addresses
+
+    def inject(self, fault: str, axis: Any = None, duration_s: float | None = None) -> None:
+        """A turntable fault (see ``TurntableSimulator.inject``), from any thread."""
+        self.call(self.turntable.inject, fault, axis, duration_s)
+
+    def clear(self, fault: str, axis: Any = None) -> None:
+        self.call(self.turntable.clear, fault, axis)
+
+    def call(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run ``fn`` in the turntable's event-loop thread."""
+        async def in_loop() -> T:
+            return fn(*args)
+        return self._run(in_loop())
+
+    def close(self) -> None:
+        self.sensor.stop()
+        if self._thread.is_alive():
+            try:
+                self._run(self.turntable.stop())
+            finally:
+                self._loop.call_soon_threadsafe(self._loop.stop)
+                self._thread.join(timeout=5)
+        if not self._loop.is_closed() and not self._loop.is_running():
+            self._loop.close()
+
+    def __enter__(self) -> SimulatedBench:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self, coro: Coroutine[Any, Any, T]) -> T:
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout=10)

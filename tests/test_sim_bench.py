@@ -1,0 +1,175 @@
+"""`magbench sim` as a user runs it: a real process, read by independent clients.
+
+The turntable is read with a plain pymodbus client and with mbpoll (libmodbus, when it is
+installed); the sensor sub with raw pyserial and a CRC written here from the protocol
+document.  Scenario files are checked for the mistakes a user makes.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import serial
+from pymodbus.client import ModbusTcpClient
+
+from bench.errors import UserInputError
+from sim_drivers.bench import SimulatedBench
+from sim_drivers.scenario import load_scenario
+
+MAGBENCH = [sys.executable, "-m", "bench.cli"]
+
+
+def crc16_modbus(data: bytes) -> int:
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
+    return crc
+
+
+def frame(kind: int, payload: bytes) -> bytes:
+    body = b"\xa5\x5a" + bytes([kind, len(payload)]) + payload
+    return body + struct.pack("<H", crc16_modbus(body))
+
+
+class SimProcess:
+    def __init__(self, *args: str) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen([*MAGBENCH, "sim", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True, env=env)
+        self.lines: list[str] = []
+        deadline = time.monotonic() + 20
+        while not any("running until Ctrl-C" in ln for ln in self.lines):
+            line = self.proc.stdout.readline()
+            if not line or time.monotonic() > deadline:
+                raise AssertionError(f"sim did not start: {self.lines} {self.proc.stderr.read()}")
+            self.lines.append(line)
+        text = "".join(self.lines)
+        m = re.search(r"Modbus TCP ([\d.]+):(\d+)", text)
+        self.host, self.port = m.group(1), int(m.group(2))
+        self.sensor_path = re.search(r"sensor sub: (\S+)", text).group(1)
+
+    def interrupt(self) -> tuple[int, str, str]:
+        self.proc.send_signal(signal.SIGINT)
+        out, err = self.proc.communicate(timeout=10)
+        return self.proc.returncode, out, err
+
+
+@pytest.fixture
+def sim() -> Iterator[SimProcess]:
+    p = SimProcess("--modbus-port", "0", "--speed", "20", "--seed", "3")
+    yield p
+    if p.proc.poll() is None:
+        p.proc.kill()
+        p.proc.wait()
+
+
+def test_sim_prints_where_its_devices_are_and_stops_cleanly_on_ctrl_c(sim: SimProcess) -> None:
+    assert sim.port > 0 and Path(sim.sensor_path).exists()
+    code, out, err = sim.interrupt()
+    assert code == 0
+    assert "stopping" in out
+    assert "Traceback" not in err
+
+
+def test_a_plain_modbus_client_reads_the_map_version(sim: SimProcess) -> None:
+    client = ModbusTcpClient(sim.host, port=sim.port, timeout=2, retries=1)
+    assert client.connect()
+    try:
+        reply = client.read_holding_registers(0, count=1, device_id=1)
+        assert not reply.isError()
+        assert reply.registers == [1]
+    finally:
+        client.close()
+
+
+@pytest.mark.skipif(shutil.which("mbpoll") is None, reason="mbpoll (Debian) not installed")
+def test_mbpoll_reads_register_0_from_magbench_sim(sim: SimProcess) -> None:
+    out = subprocess.run(["mbpoll", "-m", "tcp", "-a", "1", "-0", "-r", "0", "-c", "1",
+                          "-t", "4", "-1", "-p", str(sim.port), sim.host],
+                         capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert re.search(r"\[0\]:\s+1\b", out.stdout), out.stdout
+
+
+def test_the_sensor_sub_streams_checked_frames_on_its_serial_path(sim: SimProcess) -> None:
+    with serial.Serial(sim.sensor_path, 115200, timeout=0.2) as port:
+        port.write(frame(0x12, b"\x07"))  # START, token 7
+        buf = b""
+        deadline = time.monotonic() + 10
+        data_frames = []
+        while len(data_frames) < 5 and time.monotonic() < deadline:
+            buf += port.read(4096)
+            while (i := buf.find(b"\xa5\x5a")) >= 0 and len(buf) >= i + 4:
+                n = buf[i + 3]
+                if len(buf) < i + 6 + n:
+                    break
+                raw = buf[i:i + 6 + n]
+                assert crc16_modbus(raw[:-2]) == struct.unpack("<H", raw[-2:])[0]
+                if raw[2] == 0x01:
+                    data_frames.append(raw)
+                buf = buf[i + 6 + n:]
+    assert len(data_frames) >= 5
+    seqs = [struct.unpack_from("<I", f, 4)[0] for f in data_frames[:5]]
+    assert seqs == list(range(seqs[0], seqs[0] + 5))
+    gz = struct.unpack_from("<i", data_frames[0], 24)[0] * 1e-6
+    assert 9.7 < gz < 9.9  # the sub stands vertical at power-up
+
+
+def test_an_unknown_scenario_key_is_one_clear_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sensor]\nrate_hzz = 20\n")
+    out = subprocess.run([*MAGBENCH, "sim", "--scenario", str(bad), "--modbus-port", "0"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "rate_hzz" in lines[0] and "rate_hz" in lines[0]
+
+
+@pytest.mark.parametrize("text, words", [
+    ("speed = = 3", "TOML"),
+    ("[[magnets]]\nframe = 'room'\nposition_m = [0.3, 0, 0]\nmoment_Am2 = [0, 0, 1]\n"
+     "[[magnet_moves]]\nt_s = 1.0\nmagnet = 2\nposition_m = [0, 0.3, 0]\n", "magnet 2"),
+    ("[faults]\nserial_drop_probability = 1.5\n", "serial_drop_probability"),
+    ("[sensor]\nK = [[1, 0], [0, 1]]\n", "K"),
+    ("[faults]\nstuck_axis = 'w'\n", "stuck_axis"),
+])
+def test_scenario_mistakes_name_the_problem(tmp_path: Path, text: str, words: str) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    with pytest.raises(UserInputError, match=words):
+        load_scenario(path)
+
+
+def test_a_scenario_sets_magnets_faults_and_errors(tmp_path: Path) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text(
+        "speed = 30\nseed = 4\n"
+        "[lab]\nfield_uT = 50.0\ndip_deg = 60.0\ndeclination_deg = 0.0\n"
+        "[sensor]\nb = [1.0, 2.0, 3.0]\nmag_noise_uT = 0.0\n"
+        "[[magnets]]\nframe = 'platform'\nposition_m = [0.2, 0, 0]\nmoment_Am2 = [0, 0, 0.1]\n"
+        "[faults]\nserial_drop_probability = 0.5\n")
+    sc = load_scenario(path)
+    assert sc.speed == 30 and sc.seed == 4 and sc.drop_probability == 0.5
+    assert sc.reference.total_uT == 50.0 and sc.reference.dip_deg == 60.0
+    with SimulatedBench(sc, speed=50) as bench:
+        assert bench.clock.speed == 50
+        assert len(bench.physics.magnets) == 1
+        with serial.Serial(bench.addresses.sensor_port, timeout=0.2) as port:
+            port.write(frame(0x12, b"\x01"))
+            deadline = time.monotonic() + 10
+            while bench.sensor.counters().frames_sampled < 200 and time.monotonic() < deadline:
+                port.read(4096)
+        c = bench.sensor.counters()
+        assert 0.35 < c.frames_dropped / c.frames_sampled < 0.65
