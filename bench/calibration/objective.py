@@ -48,9 +48,15 @@ class PaperObjective:
         # Dot-product features ĝ_i m_j (9) and ĝ_i (3): ĝ·K(m − b) = Ψ·(vec K, −K b).
         gu = self.g_unit
         psi = np.concatenate([(gu[:, :, None] * m[:, None, :]).reshape(self.n, 9), gu], axis=1)
+        # E_w[(ψ·d − c)²] = dᵀ C d + (ψ̄·d − c)² with C the weighted covariance of ψ; with
+        # C = R Rᵀ the first term is ‖d R‖²: one small product per population, and centring
+        # keeps the cancellation small where the residuals vanish.
         wn = w / w.sum()
-        self._psi_moment = psi.T @ (psi * wn[:, None])  # E_w[ψψᵀ]
-        self._psi_mean = wn @ psi  # E_w[ψ]
+        self._psi_mean = wn @ psi
+        centred = psi - self._psi_mean
+        cov = centred.T @ (centred * wn[:, None])
+        eigval, eigvec = np.linalg.eigh(cov)
+        self._penalty_root = eigvec * np.sqrt(np.maximum(eigval, 0.0))
         self._penalty_scale = self.penalty_weight * 2.0 * self.field_uT * w.sum()
         self._m_t = np.ascontiguousarray(m.T)
         self._g_unit_t = np.ascontiguousarray(self.g_unit.T)
@@ -62,20 +68,19 @@ class PaperObjective:
             pop = pop[None, :]
         self.evaluations += len(pop)
         K = pop[:, :9].reshape(-1, 3, 3)
-        b = pop[:, 9:, None]
-        Kb = np.matmul(K, b)
-        f = self._magnitude_term(K, b)
+        Kb = np.matmul(K, pop[:, 9:, None])[:, :, 0]
+        f = self._magnitude_term(K, Kb)
         if self.penalty_weight:
             f += self._penalty_term(pop, Kb)
         return f
 
-    def _magnitude_term(self, K: Array, b: Array) -> Array:
-        A = np.matmul(K.transpose(0, 2, 1), K)  # KᵀK
-        Ab = np.matmul(A, b)
+    def _magnitude_term(self, K: Array, Kb: Array) -> Array:
+        # ‖Km − Kb‖² − F² = mᵀ(KᵀK)m − 2(KᵀKb)·m + ‖Kb‖² − F²
+        A = np.matmul(K.transpose(0, 2, 1), K)
         coef = np.empty((len(K), 10))
         coef[:, :6] = A.reshape(-1, 9)[:, _QUADRIC_INDEX]
-        coef[:, 6:9] = -2.0 * Ab[:, :, 0]
-        coef[:, 9] = (b * Ab).sum(axis=(1, 2)) - self.field_uT**2
+        coef[:, 6:9] = -2.0 * np.matmul(K.transpose(0, 2, 1), Kb[:, :, None])[:, :, 0]
+        coef[:, 9] = np.einsum("pi,pi->p", Kb, Kb) - self.field_uT**2
         r = coef @ self._phi_t
         np.abs(r, out=r)
         return r @ self.weights
@@ -83,11 +88,10 @@ class PaperObjective:
     def _penalty_term(self, pop: Array, Kb: Array) -> Array:
         d = np.empty((len(pop), 12))
         d[:, :9] = pop[:, :9]
-        d[:, 9:] = -Kb[:, :, 0]
-        c = self.dot_ref
-        mean_sq = ((d @ self._psi_moment) * d).sum(axis=1) - 2.0 * c * (d @ self._psi_mean)
-        mean_sq += c * c
-        np.maximum(mean_sq, 0.0, out=mean_sq)
+        d[:, 9:] = -Kb
+        spread = d @ self._penalty_root
+        offset = d @ self._psi_mean - self.dot_ref
+        mean_sq = np.einsum("pi,pi->p", spread, spread) + offset * offset
         return self._penalty_scale * np.sqrt(mean_sq)
 
     def plain(self, population: ArrayLike) -> Array:

@@ -150,18 +150,17 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     cap = np.inf if options.intensity_cap is None else options.intensity_cap
     rows = np.arange(n)
     successor = np.roll(rows, -1)
-    ones = np.ones(len(lb))
+    norm_sq = inv_span**2  # S and D are measured on dimensions normalised to [0, 1]
     history = np.empty(iterations)
     for k in range(iterations):
         # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
         # random strictly better members, E_prey the best.
         best = int(np.argmin(fx))
         experts = expert_indices(fx, draws.expert_u[k])
-        z = (x - lb) * inv_span
-        dz = z[successor] - z
-        dp = z[best] - z
-        dist_sq = np.maximum((dp * dp) @ ones, options.distance_floor)
-        intensity = draws.signed_r[k] * ((dz * dz) @ ones) / (4.0 * np.pi * dist_sq)
+        dz = x[successor] - x
+        dp = x[best] - x
+        dist_sq = np.maximum((dp * dp) @ norm_sq, options.distance_floor)
+        intensity = draws.signed_r[k] * ((dz * dz) @ norm_sq) / (4.0 * np.pi * dist_sq)
         np.minimum(intensity, cap, out=intensity)
         np.maximum(intensity, -cap, out=intensity)
         cand = x[experts] + intensity[:, None] * x[best]
@@ -174,9 +173,8 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         practice = x * draws.practice_scale[k] + draws.practice_shift[k]
         cand = clip_(np.where(draws.explore[k], cand, practice), lb, ub)
         fc = objective(cand)
-        better = fc < fx
-        x[better] = cand[better]
-        fx[better] = fc[better]
+        np.copyto(x, cand, where=(fc < fx)[:, None])  # greedy: keep the better of the two
+        np.minimum(fx, fc, out=fx)
         evaluations += n
         history[k] = fx.min()
     best = int(np.argmin(fx))
