@@ -1,0 +1,691 @@
+"""The run store: one SQLite file holding every run as it happens (append-only).
+
+Why SQLite in WAL mode: one file a technician can copy, readers (``magbench runs``, the
+console) never block the engine's writer, and with ``synchronous=NORMAL`` a commit does not
+wait for the disk: a killed or crashed process loses nothing it committed; only a power cut
+can lose the last commits (the file stays consistent either way).
+
+Samples go through a ``SampleWriter``: ``add()`` only appends to a buffer (the acquisition
+thread never waits for the disk) and a background thread commits whenever the oldest
+buffered row is ``max_delay_s`` old (0.5 s) or ``max_rows`` are waiting, so a crash loses at
+most the last half second.  Log lines are events with ``kind='log'`` and a ``level``.
+
+Threads: one connection (``check_same_thread=False``) guarded by one lock; every write is
+its own ``BEGIN IMMEDIATE`` transaction, and its audit entry goes in the same transaction.
+Other processes may open the same file at the same time (SQLite serialises the writers).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import getpass
+import hashlib
+import json
+import math
+import os
+import socket
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from bench import __version__
+from bench.errors import UserInputError
+from bench.samples import SampleSet, save_csv
+from bench.store_schema import (
+    RUN_STATUSES,
+    AuditEntry,
+    Event,
+    Measurement,
+    Run,
+    RunRef,
+    SampleRow,
+    StoredResult,
+    check_identity,
+    migrate,
+)
+
+if TYPE_CHECKING:
+    from bench.calibration.api import CalibrationResult
+
+EVENT_KINDS = ("step", "prompt", "answer", "fault", "info", "warning", "error", "log")
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+END_STATUSES = ("finished", "failed", "aborted")
+INTERRUPTED_OUTCOME = "the process ended without closing the run (killed or crashed)"
+BUSY_TIMEOUT_S = 10.0
+
+
+def default_store_path() -> Path:
+    """Where the store lives unless the configuration says otherwise (relative to cwd)."""
+    return Path("magbench-data") / "magbench.sqlite"
+
+
+class StoreError(RuntimeError):
+    """The store could not write (disk full, file locked too long, ...)."""
+
+
+RunKey = RunRef | Run | int | str
+
+
+class Store:
+    """The run store; open with ``Store.open(path)``, use as a context manager."""
+
+    def __init__(self, conn: sqlite3.Connection, path: Path, actor: str) -> None:
+        self.path = path
+        self.actor = actor  # who the audit trail names for actions without an operator
+        self._conn = conn
+        self._lock = threading.RLock()
+        self._writers: set[SampleWriter] = set()
+
+    # --- lifecycle ---------------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | Path | None = None, actor: str | None = None) -> Store:
+        """Open (creating folders and file as needed) and migrate to the current schema."""
+        path = Path(default_store_path() if path is None else path)
+        if path.is_dir():
+            raise UserInputError(f"{path}: is a folder; give the store's file name, e.g. "
+                                 f"{path / 'magbench.sqlite'}")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            conn = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
+                                   check_same_thread=False)
+        except (OSError, sqlite3.Error) as exc:
+            raise UserInputError(f"{path}: cannot open the store ({exc}); check the path "
+                                 "and its permissions") from None
+        try:
+            check_identity(conn, str(path))  # before WAL mode changes a foreign file
+            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if mode != "wal":
+                raise UserInputError(f"{path}: SQLite cannot use WAL mode here (got {mode}); "
+                                     "put the store on a local disk")
+            conn.execute("PRAGMA synchronous=NORMAL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            before, after = migrate(conn, label=str(path))
+        except sqlite3.OperationalError as exc:  # locked, read-only, disk I/O ...
+            conn.close()
+            raise UserInputError(f"{path}: cannot open the store ({exc})") from None
+        except sqlite3.DatabaseError as exc:
+            conn.close()
+            raise UserInputError(f"{path}: not a magbench store ({exc}); give the path of a "
+                                 "store made by magbench, or a new file name") from None
+        except BaseException:
+            conn.close()
+            raise
+        conn.row_factory = sqlite3.Row
+        store = cls(conn, path, actor or _default_actor())
+        if before != after:
+            with store._tx() as c:
+                store._audit(c, "store.create" if before == 0 else "store.migrate", None,
+                             {"from_version": before, "to_version": after})
+        return store
+
+    def close(self) -> None:
+        """Flush and close every open sample writer, then the connection."""
+        error: BaseException | None = None
+        for writer in list(self._writers):
+            try:
+                writer.close()
+            except Exception as exc:  # close the rest and the file anyway
+                error = error or exc
+        with self._lock:
+            self._conn.close()
+        if error is not None:
+            raise error
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._conn
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.rollback()
+                raise
+
+    def _query(self, sql: str, args: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return self._conn.execute(sql, args).fetchall()
+
+    def _rows(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        """Plain tuples, for bulk reads (samples)."""
+        with self._lock:
+            cur = self._conn.execute(sql, args)
+            cur.row_factory = None
+            return cur.fetchall()
+
+    def _audit(self, conn: sqlite3.Connection, action: str, run_id: int | None,
+               detail: Any = None, actor: str | None = None) -> None:
+        conn.execute("INSERT INTO audit (t, actor, action, run_id, detail) VALUES (?,?,?,?,?)",
+                     (_now(), actor or self.actor, action, run_id, _json_or_null(detail)))
+
+    # --- runs --------------------------------------------------------------------------
+    def create_run(self, procedure: str, version: str, parameters: dict[str, Any],
+                   bench_config: dict[str, Any], devices: dict[str, Any],
+                   operator: str) -> RunRef:
+        """Record the start of a run (status 'running', this process and host)."""
+        pid, stat = os.getpid(), _proc_stat(os.getpid())
+        record = (procedure, str(version), _json(parameters), _json(bench_config),
+                  _json(devices), operator, __version__, pid, socket.gethostname(),
+                  None if stat is None else stat[1])
+        with self._tx() as conn:
+            started = _now()
+            prefix = f"R-{started[:10].replace('-', '')}-"
+            last = conn.execute("SELECT uid FROM runs WHERE uid LIKE ? ORDER BY length(uid) "
+                                "DESC, uid DESC LIMIT 1", (prefix + "%",)).fetchone()
+            uid = f"{prefix}{int(last[0][len(prefix):]) + 1 if last else 1:04d}"
+            cur = conn.execute(
+                "INSERT INTO runs (uid, procedure, procedure_version, parameters, bench_config,"
+                " devices, operator, software_version, pid, hostname, process_start, status,"
+                " started_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,'running',?)",
+                (uid, *record, started))
+            run_id = int(cur.lastrowid)
+            self._audit(conn, "run.start", run_id, {"uid": uid, "procedure": procedure,
+                                                    "version": str(version)}, actor=operator)
+        return RunRef(run_id, uid)
+
+    def finish_run(self, run: RunKey, status: str, outcome: str) -> None:
+        """Record how a run ended; a run ends once (a second call raises UserInputError)."""
+        if status not in END_STATUSES:
+            raise ValueError(f"status must be one of {END_STATUSES}, not {status!r}")
+        ref = self._ref(run)
+        lost: StoreError | None = None
+        for writer in [w for w in self._writers if w.run.id == ref.id]:
+            try:
+                writer.close()  # the run's last samples go in before it is closed
+            except StoreError as exc:  # still record the end, then report it
+                lost = lost or exc
+        if lost is not None:
+            outcome += f" (the last samples were not stored: {lost})"
+        with self._tx() as conn:
+            done = conn.execute("UPDATE runs SET status=?, outcome=?, ended_at=? WHERE id=? "
+                                "AND status='running'", (status, outcome, _now(), ref.id))
+            if done.rowcount == 1:
+                self._audit(conn, "run.end", ref.id, {"status": status, "outcome": outcome})
+        if lost is not None:
+            raise lost
+        if done.rowcount == 1:
+            return
+        ended = self.get_run(ref.id)
+        raise UserInputError(f"run {ended.uid} has already ended ({ended.status}: "
+                             f"{ended.outcome}); a run is finished only once")
+
+    def mark_interrupted(self, include_other_hosts: bool = False) -> list[RunRef]:
+        """Close runs left 'running' by a process that is gone; call it at start-up.
+
+        A run from another host is left alone unless ``include_other_hosts`` (its process
+        cannot be checked from here).  The run's ``ended_at`` is when this was noticed.
+        """
+        host = socket.gethostname()
+        rows = self._query("SELECT id, uid, pid, hostname, process_start FROM runs "
+                           "WHERE status='running' ORDER BY id")
+        gone = [r for r in rows if (r["hostname"] == host and
+                                    not _pid_alive(r["pid"], r["process_start"]))
+                or (r["hostname"] != host and include_other_hosts)]
+        marked: list[RunRef] = []
+        if not gone:
+            return marked
+        with self._tx() as conn:
+            for r in gone:
+                done = conn.execute("UPDATE runs SET status='interrupted', outcome=?, "
+                                    "ended_at=? WHERE id=? AND status='running'",
+                                    (INTERRUPTED_OUTCOME, _now(), r["id"]))
+                if done.rowcount:
+                    self._audit(conn, "run.interrupted", r["id"],
+                                {"pid": r["pid"], "hostname": r["hostname"],
+                                 "outcome": INTERRUPTED_OUTCOME})
+                    marked.append(RunRef(r["id"], r["uid"]))
+        return marked
+
+    _RUN_SQL = ("SELECT r.*, (SELECT count(*) FROM samples s WHERE s.run_id = r.id) "
+                "AS sample_count FROM runs r")
+
+    def get_run(self, key: RunKey) -> Run:
+        """A run by integer id, its digits as text, or its uid (any case)."""
+        if isinstance(key, RunRef | Run):
+            key = key.id
+        if isinstance(key, str) and key.strip().isdigit():
+            key = int(key.strip())
+        if isinstance(key, int) and not isinstance(key, bool):
+            rows = self._query(self._RUN_SQL + " WHERE r.id = ?", (key,))
+        else:
+            key = str(key).strip().upper()
+            rows = self._query(self._RUN_SQL + " WHERE r.uid = ?", (key,))
+        if not rows:
+            raise UserInputError(f"no run {key}; `magbench runs` lists them")
+        return _run(rows[0])
+
+    def list_runs(self, limit: int = 50) -> list[Run]:
+        """Newest first, with their sample counts."""
+        return [_run(r) for r in self._query(self._RUN_SQL + " ORDER BY r.id DESC LIMIT ?",
+                                             (limit,))]
+
+    def latest_run(self, procedure: str | None = None, status: str | None = None
+                   ) -> Run | None:
+        """The newest run of ``procedure`` with ``status`` (either may be None: any)."""
+        if status is not None and status not in RUN_STATUSES:
+            raise ValueError(f"status must be one of {RUN_STATUSES}, not {status!r}")
+        rows = self._query(self._RUN_SQL + " WHERE (?1 IS NULL OR r.procedure = ?1) AND "
+                           "(?2 IS NULL OR r.status = ?2) ORDER BY r.id DESC LIMIT 1",
+                           (procedure, status))
+        return _run(rows[0]) if rows else None
+
+    def _ref(self, run: RunKey) -> RunRef:
+        if isinstance(run, RunRef):
+            return run
+        if isinstance(run, Run):
+            return run.ref
+        return self.get_run(run).ref
+
+    # --- samples -----------------------------------------------------------------------
+    def sample_writer(self, run: RunKey, max_delay_s: float = 0.5, max_rows: int = 1000
+                      ) -> SampleWriter:
+        """A buffered writer for a running run's samples (see ``SampleWriter``)."""
+        found = self.get_run(run)
+        if found.status != "running":
+            raise UserInputError(f"run {found.uid} has ended ({found.status}); samples are "
+                                 "recorded only while a run is running")
+        writer = SampleWriter(self, found.ref, max_delay_s, max_rows)
+        self._writers.add(writer)
+        return writer
+
+    def _insert_samples(self, rows: list[tuple[Any, ...]]) -> None:
+        with self._tx() as conn:
+            conn.executemany(
+                "INSERT INTO samples (run_id, seq, t_host_s, t_device_s, gx, gy, gz, mx, my,"
+                " mz, temp_c, outer_deg, inner_deg, segment, flags) VALUES "
+                "(?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
+
+    def _sample_query(self, columns: str, run: RunKey,
+                      segments: str | Sequence[str] | None) -> list[tuple[Any, ...]]:
+        sql, args = f"SELECT {columns} FROM samples WHERE run_id = ?", [self._ref(run).id]
+        if segments is not None:
+            wanted = [segments] if isinstance(segments, str) else list(segments)
+            sql += f" AND segment IN ({','.join('?' * len(wanted))})"
+            args += wanted
+        return self._rows(sql + " ORDER BY id", args)
+
+    def samples(self, run: RunKey, segments: str | Sequence[str] | None = None) -> SampleSet:
+        """The run's samples in arrival order, t_s = device time; optionally some segments.
+
+        An optional column (temperature, axis angles) is given only if every row has it.
+        """
+        rows = self._sample_query("t_device_s, gx, gy, gz, mx, my, mz, temp_c, outer_deg, "
+                                  "inner_deg", run, segments)
+        a = np.array(rows, dtype=float).reshape(len(rows), 10)
+
+        def optional(i: int) -> np.ndarray | None:
+            return None if np.isnan(a[:, i]).any() else a[:, i].copy()
+
+        return SampleSet(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy(), optional(7),
+                         optional(8), optional(9))
+
+    def sample_rows(self, run: RunKey, segments: str | Sequence[str] | None = None
+                    ) -> list[SampleRow]:
+        """Every stored column of the run's samples, in arrival order."""
+        return [SampleRow(*r) for r in self._sample_query(
+            ", ".join(SampleRow._fields), run, segments)]
+
+    def segments(self, run: RunKey) -> list[str]:
+        """The run's segment labels in the order they were first recorded."""
+        rows = self._query("SELECT segment FROM samples WHERE run_id = ? AND segment IS NOT "
+                           "NULL GROUP BY segment ORDER BY min(id)", (self._ref(run).id,))
+        return [r[0] for r in rows]
+
+    def export_csv(self, run: RunKey, path: str | Path,
+                   segments: str | Sequence[str] | None = None) -> int:
+        """Write the ``magbench calibrate`` CSV of a run's samples; returns the row count."""
+        ref, path = self._ref(run), Path(path)
+        data = self.samples(ref, segments)
+        if len(data) == 0:
+            which = "" if segments is None else f" in segment(s) {segments!r}"
+            have = self.segments(ref)
+            hint = f" (its segments: {', '.join(have)})" if segments is not None and have \
+                else ""
+            raise UserInputError(f"run {ref.uid} has no samples{which}{hint}; nothing to "
+                                 "export")
+        try:
+            save_csv(data, path)
+        except OSError as exc:
+            raise UserInputError(f"{path}: cannot write the CSV ({exc.strerror}); check that "
+                                 "the folder exists and is writable") from None
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        with self._tx() as conn:
+            self._audit(conn, "export.csv", ref.id, {"path": str(path.resolve()),
+                                                     "rows": len(data), "sha256": digest,
+                                                     "segments": segments})
+        return len(data)
+
+    # --- events, results, measurements, audit ------------------------------------------
+    def add_event(self, run: RunKey, kind: str, message: str, data: Any = None,
+                  level: str | None = None) -> int:
+        """Append an event; log lines are ``kind='log'`` with a ``level``."""
+        if kind not in EVENT_KINDS:
+            raise ValueError(f"event kind must be one of {EVENT_KINDS}, not {kind!r}")
+        if (kind == "log") != (level is not None) or (level and level not in LOG_LEVELS):
+            raise ValueError(f"a log event needs a level in {LOG_LEVELS} (other kinds none)")
+        ref = self._ref(run)
+        with self._tx() as conn:
+            cur = conn.execute("INSERT INTO events (run_id, t, kind, level, message, data) "
+                               "VALUES (?,?,?,?,?,?)", (ref.id, _now(), kind, level, message,
+                                                        _json_or_null(data)))
+        return int(cur.lastrowid)
+
+    def add_log(self, run: RunKey, level: str, message: str, data: Any = None) -> int:
+        return self.add_event(run, "log", message, data, level=level.lower())
+
+    def events(self, run: RunKey, kind: str | None = None) -> list[Event]:
+        rows = self._query("SELECT * FROM events WHERE run_id = ?1 AND (?2 IS NULL OR "
+                           "kind = ?2) ORDER BY id", (self._ref(run).id, kind))
+        return [Event(r["id"], r["run_id"], r["t"], r["kind"], r["level"], r["message"],
+                      _load(r["data"])) for r in rows]
+
+    def add_result(self, run: RunKey, result: CalibrationResult) -> int:
+        """Store a calibration result against the run whose samples produced it."""
+        ref = self._ref(run)
+        obs = result.observability.to_dict()
+        axis = result.observability.rotation_axis
+        obs["rotation_axis"] = None if axis is None else np.asarray(axis).tolist()
+        history = None if result.history is None else _json(np.asarray(result.history))
+        with self._tx() as conn:
+            cur = conn.execute(
+                "INSERT INTO results (run_id, method, model, K, b, field_ref_uT, dip_ref_deg,"
+                " metrics, observability, history, notes, runtime_s, evaluations, seed,"
+                " created_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (ref.id, result.method, result.model, _json(result.K), _json(result.b),
+                 float(result.field_ref_uT), float(result.dip_ref_deg), _json(result.metrics),
+                 _json(obs), history, _json(list(result.notes)), float(result.runtime_s),
+                 int(result.evaluations), None if result.seed is None else int(result.seed),
+                 _now()))
+            result_id = int(cur.lastrowid)
+            self._audit(conn, "result.add", ref.id, {"result_id": result_id,
+                                                     "method": result.method,
+                                                     "model": result.model})
+        return result_id
+
+    def results(self, run: RunKey) -> list[StoredResult]:
+        rows = self._query("SELECT * FROM results WHERE run_id = ? ORDER BY id",
+                           (self._ref(run).id,))
+        return [StoredResult(
+            r["id"], r["run_id"], r["created_at"], r["method"], r["model"],
+            np.array(json.loads(r["K"]), dtype=float), np.array(json.loads(r["b"]), dtype=float),
+            r["field_ref_uT"], r["dip_ref_deg"], json.loads(r["metrics"]),
+            json.loads(r["observability"]), r["runtime_s"], r["evaluations"], r["seed"],
+            None if r["history"] is None else np.array(json.loads(r["history"]), dtype=float),
+            json.loads(r["notes"])) for r in rows]
+
+    def add_measurement(self, run: RunKey, name: str, value: float, unit: str,
+                        low: float | None, high: float | None, verdict: str,
+                        station: str | None = None) -> int:
+        """Store a verification check as taken: value, unit, limits and the verdict given."""
+        if verdict not in ("pass", "fail"):
+            raise ValueError(f"verdict must be 'pass' or 'fail', not {verdict!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"measurement {name!r}: value {value} is not a finite number")
+        ref = self._ref(run)
+        with self._tx() as conn:
+            cur = conn.execute(
+                "INSERT INTO measurements (run_id, name, value, unit, low, high, verdict, "
+                "station, t) VALUES (?,?,?,?,?,?,?,?,?)",
+                (ref.id, name, float(value), unit, _float_or_none(low), _float_or_none(high),
+                 verdict, station, _now()))
+        return int(cur.lastrowid)
+
+    def measurements(self, run: RunKey) -> list[Measurement]:
+        rows = self._query("SELECT * FROM measurements WHERE run_id = ? ORDER BY id",
+                           (self._ref(run).id,))
+        return [Measurement(r["id"], r["run_id"], r["name"], r["value"], r["unit"], r["low"],
+                            r["high"], r["verdict"], r["station"], r["t"]) for r in rows]
+
+    def audit(self, run: RunKey | None = None) -> list[AuditEntry]:
+        """The audit trail, oldest first: all of it, or one run's."""
+        run_id = None if run is None else self._ref(run).id
+        rows = self._query("SELECT * FROM audit WHERE ?1 IS NULL OR run_id = ?1 ORDER BY id",
+                           (run_id,))
+        return [AuditEntry(r["id"], r["t"], r["actor"], r["action"], r["run_id"],
+                           _load(r["detail"])) for r in rows]
+
+
+@dataclass
+class WriterStats:
+    rows_committed: int = 0
+    commits: int = 0
+    total_commit_s: float = 0.0
+    max_commit_s: float = 0.0
+
+
+class SampleWriter:
+    """Buffers one run's samples and commits them from a background thread.
+
+    ``add()`` never touches the disk, so the acquisition thread is not held up by a commit
+    or by a reader.  A commit happens once the oldest buffered row is ``max_delay_s`` old or
+    ``max_rows`` rows are waiting, and on ``flush()`` / ``close()``.  If a commit fails the
+    rows stay buffered and are retried; ``add()`` and ``flush()`` raise ``StoreError`` until
+    a retry succeeds, so the engine learns of it at once.
+    """
+
+    def __init__(self, store: Store, run: RunRef, max_delay_s: float = 0.5,
+                 max_rows: int = 1000) -> None:
+        self.store, self.run = store, run
+        self.max_delay_s, self.max_rows = max_delay_s, max_rows
+        self.stats = WriterStats()
+        self._cond = threading.Condition()
+        self._buffer: list[tuple[Any, ...]] = []
+        self._oldest = 0.0  # monotonic arrival time of the oldest buffered row
+        self._added = self._committed = self._wanted = 0  # row counts
+        self._error: BaseException | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop, daemon=True,
+                                        name=f"sample-writer-{run.uid}")
+        self._thread.start()
+
+    def add(self, rows: SampleRow | Iterable[SampleRow]) -> None:
+        """Take one row or many; ValueError for a non-finite value (nothing is taken)."""
+        batch = [self._clean(rows)] if isinstance(rows, SampleRow) else \
+            [self._clean(r if isinstance(r, SampleRow) else SampleRow(*r)) for r in rows]
+        with self._cond:
+            self._check()
+            if not self._buffer:
+                self._oldest = time.monotonic()
+                self._cond.notify_all()  # start the clock of the flusher
+            self._buffer.extend(batch)
+            self._added += len(batch)
+            lagging = len(self._buffer) >= self.max_rows
+            if lagging:
+                self._cond.notify_all()
+        if lagging:  # let the flusher in: a tight producer would otherwise starve it
+            time.sleep(0)
+
+    def flush(self, timeout_s: float = 30.0) -> None:
+        """Return once every row added so far is committed."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            target = self._wanted = max(self._wanted, self._added)
+            self._cond.notify_all()
+            while self._committed < target:
+                if self._error is not None:
+                    raise StoreError(f"run {self.run.uid}: samples not stored: "
+                                     f"{self._error}") from self._error
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise StoreError(f"run {self.run.uid}: samples not committed within "
+                                     f"{timeout_s:g} s")
+                self._cond.wait(min(0.1, remaining))
+
+    def close(self) -> None:
+        """Commit what is buffered and stop the thread; later ``add()`` calls raise."""
+        try:
+            if not self._closed:
+                self.flush()
+        finally:
+            with self._cond:
+                self._closed = True
+                self._cond.notify_all()
+            self._thread.join()
+            self.store._writers.discard(self)
+
+    def __enter__(self) -> SampleWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check(self) -> None:
+        if self._closed:
+            raise StoreError(f"run {self.run.uid}: the sample writer is closed")
+        if self._error is not None:
+            raise StoreError(f"run {self.run.uid}: samples not stored: {self._error}") \
+                from self._error
+
+    def _clean(self, r: SampleRow) -> tuple[Any, ...]:
+        """Plain Python types, checked here: a bad row must not poison a whole batch."""
+        required = (float(r.t_host_s), float(r.t_device_s), float(r.gx), float(r.gy),
+                    float(r.gz), float(r.mx), float(r.my), float(r.mz))
+        if not all(map(math.isfinite, required)):
+            raise ValueError(f"sample seq={r.seq}: non-finite value in {required}")
+        return (self.run.id, None if r.seq is None else int(r.seq), *required,
+                _float_or_none(r.temp_c), _float_or_none(r.outer_deg),
+                _float_or_none(r.inner_deg), r.segment, int(r.flags))
+
+    def _due(self) -> bool:
+        return bool(self._buffer) and (
+            len(self._buffer) >= self.max_rows or self._wanted > self._committed
+            or time.monotonic() >= self._oldest + self.max_delay_s)
+
+    def _loop(self) -> None:
+        with self._cond:
+            while not (self._closed and not self._due()):
+                if not self._due():
+                    wait = self._oldest + self.max_delay_s - time.monotonic() \
+                        if self._buffer else None
+                    self._cond.wait(wait)
+                    continue
+                rows, self._buffer = self._buffer, []
+                self._cond.release()  # add() goes on while the rows are written
+                try:
+                    start = time.perf_counter()
+                    self.store._insert_samples(rows)
+                    elapsed, error = time.perf_counter() - start, None
+                except Exception as exc:  # keep the rows, retry after max_delay_s
+                    elapsed, error = 0.0, exc
+                finally:
+                    self._cond.acquire()
+                if error is None:
+                    self._committed += len(rows)
+                    self._error = None
+                    s = self.stats
+                    s.rows_committed, s.commits = s.rows_committed + len(rows), s.commits + 1
+                    s.total_commit_s += elapsed
+                    s.max_commit_s = max(s.max_commit_s, elapsed)
+                else:
+                    self._buffer = rows + self._buffer
+                    self._error = error
+                    self._oldest = time.monotonic()
+                    self._cond.notify_all()
+                    if self._closed:
+                        return
+                    self._cond.wait(self.max_delay_s)
+                self._cond.notify_all()
+
+
+# --- helpers ---------------------------------------------------------------------------
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def _default_actor() -> str:
+    try:
+        return getpass.getuser()
+    except Exception:  # no login name in some containers
+        return "unknown"
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, set | frozenset):
+        return sorted(value)
+    raise TypeError(f"{type(value).__name__} cannot be stored as JSON")
+
+
+def _json(value: Any) -> str:
+    return json.dumps(value, default=_json_default, ensure_ascii=False)
+
+
+def _json_or_null(value: Any) -> str | None:
+    return None if value is None else _json(value)
+
+
+def _load(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+def _float_or_none(value: float | None) -> float | None:
+    """None for a missing value (SQLite would store NaN as NULL anyway)."""
+    if value is None:
+        return None
+    value = float(value)
+    return None if math.isnan(value) else value
+
+
+def _run(r: sqlite3.Row) -> Run:
+    return Run(r["id"], r["uid"], r["procedure"], r["procedure_version"],
+               json.loads(r["parameters"]), json.loads(r["bench_config"]),
+               json.loads(r["devices"]), r["operator"], r["software_version"], r["status"],
+               r["outcome"], r["started_at"], r["ended_at"], r["pid"], r["hostname"],
+               r["sample_count"])
+
+
+def _proc_stat(pid: int) -> tuple[str, str] | None:
+    """(state, boot id + start tick) of ``pid`` from Linux /proc; None where unknown.
+
+    The start tick tells the run's own process from a later one given the same pid (pids
+    are reused, and after a reboot they start again from low numbers).
+    """
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()  # the name in parentheses may hold spaces
+    return fields[0], f"{boot}:{fields[19]}"  # fields 3 (state) and 22 (starttime)
+
+
+def _pid_alive(pid: int, process_start: str | None) -> bool:
+    """Is the process that started a run still running?  When unsure, say yes."""
+    if pid <= 0 or os.name != "posix":  # os.kill(pid, 0) would terminate on Windows
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # exists, belongs to another user
+    stat = _proc_stat(pid)
+    if stat is None:
+        return True
+    state, start = stat
+    if state in ("Z", "X"):  # killed, not yet reaped by its parent
+        return False
+    return process_start is None or start == process_start
+
+
+__all__ = ["END_STATUSES", "EVENT_KINDS", "INTERRUPTED_OUTCOME", "LOG_LEVELS", "AuditEntry",
+           "Event", "Measurement", "Run", "RunRef", "SampleRow", "SampleWriter", "Store",
+           "StoreError", "StoredResult", "WriterStats", "default_store_path"]

@@ -1,0 +1,311 @@
+"""The run store's schema and its migrations (used by ``bench.store``).
+
+The schema version is SQLite's ``PRAGMA user_version``; ``MIGRATIONS[i]`` takes a database
+from version i to i + 1.  ``migrate`` applies the missing steps in one ``BEGIN IMMEDIATE``
+transaction, so an interrupted upgrade leaves the old version intact, and two processes
+opening a fresh store at once do not both create it.  A database newer than this code is
+refused rather than guessed at.  A step is a tuple of single SQL statements (not a script:
+``executescript`` would commit the transaction half way).
+
+Records are append-only (architecture: runs are written as they happen): triggers refuse
+UPDATE and DELETE on samples, events, results, measurements and audit, and any change to a
+run that has ended.  JSON columns hold UTF-8 text; timestamps are UTC ISO 8601 text.
+
+The record types at the end are the rows as ``bench.store`` hands them back.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+
+from bench.errors import UserInputError
+
+if TYPE_CHECKING:
+    from bench.calibration.api import CalibrationResult
+
+APPLICATION_ID = 0x4D47424E  # "MGBN": marks the file as a magbench store (PRAGMA application_id)
+RUN_STATUSES = ("running", "finished", "failed", "aborted", "interrupted")
+
+
+@dataclass(frozen=True)
+class Migration:
+    version: int  # the version the database has after this step
+    description: str
+    statements: tuple[str, ...]
+
+
+def _append_only(table: str) -> tuple[str, ...]:
+    return tuple(
+        f"CREATE TRIGGER {table}_no_{op.lower()} BEFORE {op} ON {table} "
+        f"BEGIN SELECT RAISE(ABORT, '{table} are append-only'); END"
+        for op in ("UPDATE", "DELETE"))
+
+
+_STATUS_LIST = ", ".join(f"'{s}'" for s in RUN_STATUSES)
+
+V1 = Migration(1, "runs, samples, events (and log lines), results, measurements, audit", (
+    f"""CREATE TABLE runs (
+        id INTEGER PRIMARY KEY,
+        uid TEXT NOT NULL UNIQUE,              -- R-YYYYMMDD-NNNN (UTC date, count that day)
+        procedure TEXT NOT NULL,
+        procedure_version TEXT NOT NULL,
+        parameters TEXT NOT NULL,              -- JSON
+        bench_config TEXT NOT NULL,            -- JSON snapshot of the bench configuration
+        devices TEXT NOT NULL,                 -- JSON identities (serials, firmware, maps)
+        operator TEXT NOT NULL,
+        software_version TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ({_STATUS_LIST})),
+        outcome TEXT,                          -- why it ended
+        started_at TEXT NOT NULL,
+        ended_at TEXT,
+        pid INTEGER NOT NULL,
+        hostname TEXT NOT NULL,
+        process_start TEXT                     -- boot id + start tick: tells a reused pid
+    )""",
+    """CREATE TABLE samples (
+        id INTEGER PRIMARY KEY,                -- arrival order
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        seq INTEGER,                           -- device sequence number (wraps at 2**32)
+        t_host_s REAL NOT NULL,
+        t_device_s REAL NOT NULL,
+        gx REAL NOT NULL, gy REAL NOT NULL, gz REAL NOT NULL,   -- m/s², sensor axes
+        mx REAL NOT NULL, my REAL NOT NULL, mz REAL NOT NULL,   -- µT, raw
+        temp_c REAL, outer_deg REAL, inner_deg REAL,
+        segment TEXT,                          -- e.g. 'rev 2', 'tilt 30 roll 90'
+        flags INTEGER NOT NULL DEFAULT 0       -- bit mask owned by the acquisition
+    )""",
+    "CREATE INDEX samples_run_time ON samples(run_id, t_device_s)",
+    """CREATE TABLE events (
+        id INTEGER PRIMARY KEY,
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        t TEXT NOT NULL,
+        kind TEXT NOT NULL,                    -- step, prompt, answer, fault, ... , log
+        level TEXT,                            -- log lines only: debug, info, warning, ...
+        message TEXT NOT NULL,
+        data TEXT                              -- JSON or NULL
+    )""",
+    "CREATE INDEX events_run ON events(run_id)",
+    """CREATE TABLE results (
+        id INTEGER PRIMARY KEY,
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        method TEXT NOT NULL,
+        model TEXT NOT NULL,
+        K TEXT NOT NULL,                       -- JSON 3×3
+        b TEXT NOT NULL,                       -- JSON 3, µT
+        field_ref_uT REAL NOT NULL,
+        dip_ref_deg REAL NOT NULL,
+        metrics TEXT NOT NULL,                 -- JSON
+        observability TEXT NOT NULL,           -- JSON: Observability.to_dict() + rotation_axis
+        history TEXT,                          -- JSON list of floats or NULL
+        notes TEXT NOT NULL,                   -- JSON list of strings
+        runtime_s REAL NOT NULL,
+        evaluations INTEGER NOT NULL,
+        seed INTEGER,
+        created_at TEXT NOT NULL
+    )""",
+    "CREATE INDEX results_run ON results(run_id)",
+    """CREATE TABLE measurements (
+        id INTEGER PRIMARY KEY,
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        name TEXT NOT NULL,
+        value REAL NOT NULL,
+        unit TEXT NOT NULL,
+        low REAL,                              -- NULL: no lower limit
+        high REAL,                             -- NULL: no upper limit
+        verdict TEXT NOT NULL CHECK (verdict IN ('pass', 'fail')),
+        station TEXT,
+        t TEXT NOT NULL
+    )""",
+    "CREATE INDEX measurements_run ON measurements(run_id)",
+    """CREATE TABLE audit (
+        id INTEGER PRIMARY KEY,
+        t TEXT NOT NULL,
+        actor TEXT NOT NULL,
+        action TEXT NOT NULL,                  -- run.start, run.end, result.add, export.csv ...
+        run_id INTEGER REFERENCES runs(id),
+        detail TEXT                            -- JSON or NULL
+    )""",
+    "CREATE INDEX audit_run ON audit(run_id)",
+    *(s for t in ("samples", "events", "results", "measurements", "audit")
+      for s in _append_only(t)),
+    "CREATE TRIGGER runs_ended_no_update BEFORE UPDATE ON runs WHEN OLD.status <> 'running' "
+    "BEGIN SELECT RAISE(ABORT, 'an ended run cannot be changed'); END",
+    "CREATE TRIGGER runs_no_delete BEFORE DELETE ON runs "
+    "BEGIN SELECT RAISE(ABORT, 'runs are append-only'); END",
+))
+
+MIGRATIONS: tuple[Migration, ...] = (V1,)
+SCHEMA_VERSION = MIGRATIONS[-1].version
+
+
+def user_version(conn: sqlite3.Connection) -> int:
+    return int(conn.execute("PRAGMA user_version").fetchone()[0])
+
+
+def migrate(conn: sqlite3.Connection, steps: tuple[Migration, ...] = MIGRATIONS,
+            label: str = "store") -> tuple[int, int]:
+    """Bring the database up to the last step; returns (version before, version after).
+
+    ``conn`` must be in autocommit mode (``isolation_level=None``): the transaction here is
+    explicit.  ``label`` names the file in errors.
+    """
+    known = steps[-1].version
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        before = check_identity(conn, label, known)
+        for step in steps:
+            if step.version > before:
+                for statement in step.statements:
+                    conn.execute(statement)
+        if before < known:
+            conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+            conn.execute(f"PRAGMA user_version = {known}")
+        conn.execute("COMMIT")
+    except BaseException:
+        conn.rollback()
+        raise
+    return before, max(before, known)
+
+
+def check_identity(conn: sqlite3.Connection, label: str, known: int = SCHEMA_VERSION) -> int:
+    """Refuse another program's SQLite file or a newer store; returns the schema version.
+
+    Reads only the header and the table list, so a foreign file is left untouched.
+    """
+    version = user_version(conn)
+    app_id = int(conn.execute("PRAGMA application_id").fetchone()[0])
+    tables = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
+    if app_id not in (0, APPLICATION_ID) or (app_id == 0 and tables):
+        raise UserInputError(f"{label}: this SQLite file is not a magbench store; give the "
+                             "path of a store made by magbench, or a new file name")
+    if version > known:
+        raise UserInputError(f"store schema v{version} is newer than this magbench "
+                             f"(v{known}); upgrade magbench")
+    return version
+
+
+# --- the records read back (re-exported by bench.store) ------------------------------
+@dataclass(frozen=True)
+class RunRef:
+    id: int
+    uid: str  # R-YYYYMMDD-NNNN: what a technician types
+
+
+@dataclass(frozen=True)
+class Run:
+    id: int
+    uid: str
+    procedure: str
+    procedure_version: str
+    parameters: dict[str, Any]
+    bench_config: dict[str, Any]
+    devices: dict[str, Any]
+    operator: str
+    software_version: str
+    status: str
+    outcome: str | None
+    started_at: str
+    ended_at: str | None
+    pid: int
+    hostname: str
+    sample_count: int
+
+    @property
+    def ref(self) -> RunRef:
+        return RunRef(self.id, self.uid)
+
+
+class SampleRow(NamedTuple):
+    """One sample as the acquisition hands it over (g in m/s², m in µT, sensor axes)."""
+
+    seq: int | None
+    t_host_s: float
+    t_device_s: float
+    gx: float
+    gy: float
+    gz: float
+    mx: float
+    my: float
+    mz: float
+    temp_c: float | None = None
+    outer_deg: float | None = None
+    inner_deg: float | None = None
+    segment: str | None = None
+    flags: int = 0
+
+
+@dataclass(frozen=True)
+class Event:
+    id: int
+    run_id: int
+    t: str
+    kind: str
+    level: str | None
+    message: str
+    data: Any
+
+
+@dataclass(frozen=True)
+class Measurement:
+    id: int
+    run_id: int
+    name: str
+    value: float
+    unit: str
+    low: float | None
+    high: float | None
+    verdict: str
+    station: str | None
+    t: str
+
+
+@dataclass(frozen=True)
+class AuditEntry:
+    id: int
+    t: str
+    actor: str
+    action: str
+    run_id: int | None
+    detail: Any
+
+
+@dataclass(frozen=True)
+class StoredResult:
+    """A stored ``CalibrationResult`` (same field names), without importing the solvers."""
+
+    id: int
+    run_id: int
+    created_at: str
+    method: str
+    model: str
+    K: np.ndarray
+    b: np.ndarray
+    field_ref_uT: float
+    dip_ref_deg: float
+    metrics: dict[str, float]
+    observability: dict[str, Any]  # Observability.to_dict() plus rotation_axis
+    runtime_s: float
+    evaluations: int
+    seed: int | None
+    history: np.ndarray | None
+    notes: list[str]
+
+    def to_result(self) -> CalibrationResult:
+        from bench.calibration.api import CalibrationResult
+        from bench.calibration.observability import Observability
+
+        o = self.observability
+        axis = o.get("rotation_axis")
+        obs = Observability(o["identifiable"], o["rank"],
+                            math.inf if o["condition"] is None else o["condition"],
+                            list(o["unobservable"]), None if axis is None else np.array(axis))
+        return CalibrationResult(self.method, self.model, self.K.copy(), self.b.copy(),
+                                 self.field_ref_uT, self.dip_ref_deg, dict(self.metrics), obs,
+                                 self.runtime_s, self.evaluations, self.seed,
+                                 None if self.history is None else self.history.copy(),
+                                 list(self.notes))
