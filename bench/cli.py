@@ -58,6 +58,46 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also serve the turntable over Modbus RTU on a serial device")
     sim.set_defaults(func=cmd_sim)
 
+    run = sub.add_parser("run", help="run a bench procedure")
+    run.add_argument("procedure", metavar="PROCEDURE",
+                     help="azimuth-sweep, drilling-sim, multi-position or verification")
+    run.add_argument("--sim", action="store_true", help="on the simulated bench, in-process")
+    run.add_argument("--config", type=Path, metavar="FILE", help="bench configuration (TOML)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="a procedure parameter (repeatable)")
+    run.add_argument("--speed", type=float, default=None, metavar="X",
+                     help="with --sim: simulated seconds per wall second (default 50)")
+    run.add_argument("--scenario", type=Path, metavar="FILE.toml", help="with --sim")
+    run.add_argument("--operator", default=None, help="operator name for the record")
+    run.add_argument("--interactive", action="store_true",
+                     help="with --sim: answer the prompts at the terminal yourself")
+    run.set_defaults(func=cmd_run)
+
+    runs = sub.add_parser("runs", help="list the stored runs")
+    runs.add_argument("--config", type=Path, metavar="FILE")
+    runs.add_argument("--limit", type=int, default=20)
+    runs.set_defaults(func=cmd_runs)
+
+    show = sub.add_parser("show", help="show one run: record, results, checks, events")
+    show.add_argument("run", metavar="RUN", help="run id or uid (R-YYYYMMDD-NNNN)")
+    show.add_argument("--config", type=Path, metavar="FILE")
+    show.set_defaults(func=cmd_show)
+
+    export = sub.add_parser("export", help="export a run's samples")
+    export.add_argument("run", metavar="RUN")
+    export.add_argument("--csv", type=Path, required=True, metavar="FILE",
+                        help="the magbench calibrate input format")
+    export.add_argument("--segment", action="append", default=None, metavar="NAME")
+    export.add_argument("--config", type=Path, metavar="FILE")
+    export.set_defaults(func=cmd_export)
+
+    config = sub.add_parser("config", help="bench configuration")
+    config_sub = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    check = config_sub.add_parser("check", help="validate it and test the connections")
+    check.add_argument("--config", type=Path, metavar="FILE")
+    check.add_argument("--sim", action="store_true", help="test against the simulated bench")
+    check.set_defaults(func=cmd_config_check)
+
     demo = sub.add_parser("demo", help="run every method on generated data and compare")
     demo.add_argument("--seed", type=int, default=0, metavar="N")
     demo.add_argument("--iterations", type=int, default=600, metavar="N")
@@ -162,6 +202,56 @@ def cmd_sim(args: argparse.Namespace) -> int:
     finally:
         bench.close()
     return 0
+
+
+def _store(config_path: Path | None):
+    from bench.config import load_config
+    from bench.store import Store
+
+    return Store.open(load_config(config_path).store.path)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from bench.runner import run_from_cli
+
+    return run_from_cli(args)
+
+
+def cmd_runs(args: argparse.Namespace) -> int:
+    with _store(args.config) as store:
+        store.mark_interrupted()
+        runs = store.list_runs(args.limit)
+        if not runs:
+            print("no runs yet; start one with `magbench run PROCEDURE --sim`")
+            return 0
+        print(f"{'run':16} {'procedure':15} {'status':12} {'started (UTC)':20} samples")
+        for r in runs:
+            print(f"{r.uid:16} {r.procedure:15} {r.status:12} {r.started_at[:19]:20} "
+                  f"{r.sample_count}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from reports.run_report import format_run
+
+    with _store(args.config) as store:
+        print(format_run(store, args.run))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    if not args.csv.parent.is_dir():
+        raise UserInputError(f"--csv {args.csv}: folder {args.csv.parent} does not exist")
+    with _store(args.config) as store:
+        n = store.export_csv(args.run, args.csv, segments=args.segment)
+    print(f"wrote {args.csv} ({n} samples); re-solve with `magbench calibrate {args.csv}`")
+    return 0
+
+
+def cmd_config_check(args: argparse.Namespace) -> int:
+    from bench.runner import check_config
+
+    return check_config(args.config, args.sim)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

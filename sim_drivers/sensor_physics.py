@@ -236,6 +236,13 @@ class SensorPhysics:
             self._magnets.append(Magnet(magnet.position_m, magnet.moment_Am2, magnet.frame))
             return len(self._magnets) - 1
 
+    def set_mounting(self, mounting: Mounting) -> None:
+        """The operator re-clamps the sub (e.g. at another roll): applies from now on."""
+        C = mounting.C_mount()
+        with self._lock:
+            self.mounting = mounting
+            self._C_mount = C
+
     def move_magnet(self, index: int, position_m: ArrayLike,
                     moment_Am2: ArrayLike | None = None) -> None:
         """The operator moves a magnet: applies to samples computed after the call."""

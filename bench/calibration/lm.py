@@ -48,7 +48,7 @@ def fit_lm(residuals: FieldResiduals, theta0: Array, loss: str = "linear",
     method = "lm" if loss == "linear" else "trf"
     res = least_squares(residuals, theta0, jac=residuals.jacobian, method=method, loss=loss,
                         f_scale=f_scale, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                        max_nfev=2000)
+                        max_nfev=500)
     nfev = int(res.nfev) + int(res.njev or 0)
     return LMFit(res.x, bool(res.success), nfev, start, str(res.message))
 

@@ -1,0 +1,122 @@
+"""``magbench run`` and ``magbench config check``: configuration, drivers, engine, output.
+
+Everything that can be checked before the table moves is checked first: the procedure,
+its parameters, the configuration, the scenario.  The engine then guarantees the stop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import getpass
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from bench.acquisition import Acquisition, describe
+from bench.config import load_config
+from bench.engine import RunSummary, run_procedure
+from bench.errors import UserInputError
+from bench.operator import TerminalOperator
+from bench.session import SIM_SPEED, open_bench, sim_operator
+from bench.store import Store
+from procedures import get_procedure
+
+EXIT_FAILED, EXIT_ABORTED = 1, 3
+
+
+class ProgressPrinter:
+    """One line per step, with the fraction done when the procedure knows it."""
+
+    def __init__(self, out: Any = None) -> None:
+        self.out = out or sys.stdout
+        self.start = time.monotonic()
+
+    def __call__(self, message: str, fraction: float | None) -> None:
+        done = f"{100 * fraction:3.0f}%" if fraction is not None else "    "
+        self.out.write(f"[{time.monotonic() - self.start:6.1f} s {done}] {message}\n")
+        self.out.flush()
+
+
+def run_from_cli(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    procedure = get_procedure(args.procedure)
+    params = procedure.resolve(args.set)
+    if not args.sim and (args.scenario or args.speed or args.interactive):
+        raise UserInputError("--scenario, --speed and --interactive need --sim")
+    scenario = None
+    if args.scenario:
+        from sim_drivers.scenario import load_scenario
+        scenario = load_scenario(args.scenario)
+    if args.speed is not None and args.speed <= 0:
+        raise UserInputError(f"--speed {args.speed}: give a positive factor")
+    reference = config.reference_field()
+    with Store.open(config.store.path) as store:
+        for run in store.mark_interrupted():
+            print(f"note: run {run.uid} was left running by a process that ended; marked "
+                  "interrupted (its samples are kept)")
+        summary = execute(procedure, params, store, config, reference, args.sim,
+                          args.speed or SIM_SPEED, scenario, args.operator, args.interactive)
+        print(format_summary(summary, store.path))
+    if summary.status == "aborted":
+        return EXIT_ABORTED
+    if summary.status != "finished" or summary.verdict == "fail":
+        return EXIT_FAILED
+    return 0
+
+
+def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, reference: Any,
+            sim: bool, speed: float, scenario: Any = None, operator_name: str | None = None,
+            interactive: bool = False, progress: Any = None, operator: Any = None
+            ) -> RunSummary:
+    """One run on the configured (or simulated) bench, recorded in ``store``."""
+    with open_bench(config, sim=sim, speed=speed, scenario=scenario) as bench:
+        if operator is None:
+            operator = sim_operator(bench.sim) if sim and not interactive \
+                else TerminalOperator()
+        acquisition = Acquisition(store, bench.sensor, bench.recorder,
+                                  bench.config.sensor.rate_hz)
+        return run_procedure(
+            procedure, params, store=store, turntable=bench.turntable,
+            acquisition=acquisition, operator=operator, config=bench.config,
+            reference=reference, devices=describe(bench.sensor, bench.turntable),
+            operator_name=operator_name or getpass.getuser(),
+            progress=progress or ProgressPrinter(), sim=bench.sim)
+
+
+def format_summary(summary: RunSummary, store_path: Path) -> str:
+    lines = [f"run {summary.run.uid}: {summary.status} — {summary.outcome}"]
+    results = {k: v for k, v in summary.results.items() if isinstance(v, dict)}
+    if results:
+        lines.append(f"  {'method':8} {'model':7} {'|B| rms µT':>11} {'heading° rms':>13} "
+                     "identified")
+        for method, row in results.items():
+            heading = row.get("heading_vs_encoder_rms_deg")
+            lines.append(f"  {method:8} {row['model']:7} {row['field_error_rms_uT']:11.3f} "
+                         f"{'' if heading is None else f'{heading:13.3f}':>13} "
+                         f"{'yes' if row['identifiable'] else 'no'}")
+    if summary.verdict:
+        r = summary.results
+        lines.append(f"  verification {summary.verdict.upper()}: {r['checks'] - r['failed']} "
+                     f"of {r['checks']} checks within limits at {r['stations']} stations")
+    lines.append(f"  stored in {store_path}; `magbench show {summary.run.uid}` for details, "
+                 f"`magbench export {summary.run.uid} --csv FILE` for the samples")
+    return "\n".join(lines)
+
+
+def check_config(path: Path | None, sim: bool) -> int:
+    """Validate the configuration, then talk to each device once."""
+    config = load_config(path)
+    print(f"configuration: {config.source} — valid")
+    ref = config.reference_field()
+    print(f"reference field: {ref.total_uT:.3f} µT, dip {ref.dip_deg:.2f}°, declination "
+          f"{ref.declination_deg:.2f}° ({ref.source})")
+    with open_bench(config, sim=sim) as bench:
+        st = bench.turntable.status()
+        print(f"turntable: connected ({'ready' if st.ready else 'not ready'}, "
+              f"{'homed' if st.all_homed else 'not homed'}, e-stop "
+              f"{'open' if st.estop_open else 'closed'})")
+        ident = bench.sensor.identify()
+        print(f"sensor sub: {ident.model} serial {ident.serial} firmware {ident.firmware}")
+    print("all checks passed")
+    return 0

@@ -1,0 +1,121 @@
+"""Opening the bench: the drivers for a configuration, or the simulated bench in-process.
+
+``open_bench`` yields connected drivers and closes them however the block ends (the
+turntable driver stops all motion when it closes).  With ``sim=True`` the simulated bench
+starts first (real Modbus TCP on loopback, a real pty) and the drivers are pointed at it:
+the same code path as hardware.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bench.config import BenchConfig, SensorConfig, TurntableConfig
+from bench.errors import UserInputError
+from bench.operator import AutoOperator
+from drivers.modbus_link import Endpoint
+from drivers.modbus_turntable import ModbusTurntable
+from drivers.pairing import AngleRecorder
+from drivers.sensor_sub import SensorError, SensorSub
+from drivers.turntable_errors import TurntableError
+
+SIM_SPEED = 50.0
+
+
+@dataclass
+class BenchHandles:
+    config: BenchConfig
+    turntable: ModbusTurntable
+    sensor: SensorSub
+    recorder: AngleRecorder
+    sim: Any = None  # sim_drivers.bench.SimulatedBench when simulated
+
+
+def endpoint(cfg: TurntableConfig) -> Endpoint:
+    if cfg.transport == "rtu":
+        return Endpoint.serial(cfg.serial_port, cfg.baudrate)
+    return Endpoint.tcp(cfg.host, cfg.port)
+
+
+@contextlib.contextmanager
+def open_bench(config: BenchConfig, sim: bool = False, speed: float = SIM_SPEED,
+               scenario: Any = None) -> Iterator[BenchHandles]:
+    stack = contextlib.ExitStack()
+    with stack:
+        simbench = None
+        if sim:
+            from sim_drivers.bench import SimulatedBench
+
+            simbench = SimulatedBench(scenario, speed=speed)
+            addr = simbench.start()
+            stack.callback(simbench.close)
+            config = config.with_overrides(
+                turntable=TurntableConfig(transport="tcp", host=addr.modbus_host,
+                                          port=addr.modbus_port),
+                sensor=SensorConfig(port=addr.sensor_port, rate_hz=config.sensor.rate_hz))
+        kwargs: dict[str, Any] = {"map_path": config.turntable.map} if config.turntable.map \
+            else {}
+        if simbench is not None:
+            # The simulated device runs its watchdog in simulated time: scale it so that it
+            # still means about one wall second of silence from the host.
+            kwargs["watchdog_ms"] = int(min(60000, 1000 * simbench.clock.speed))
+        try:
+            turntable = ModbusTurntable(endpoint(config.turntable),
+                                        device_id=config.turntable.device_id, **kwargs)
+            turntable.connect()
+        except TurntableError as exc:
+            raise UserInputError(f"turntable at {endpoint(config.turntable)}: {exc}; check "
+                                 "[turntable] in the configuration") from None
+        stack.callback(turntable.close)
+        try:
+            sensor = SensorSub(config.sensor.port, baudrate=config.sensor.baudrate)
+            stack.callback(sensor.close)
+            sensor.set_rate(config.sensor.rate_hz)
+        except SensorError as exc:
+            raise UserInputError(f"sensor sub: {exc}; check [sensor] in the configuration"
+                                 ) from None
+        recorder = AngleRecorder(turntable.read_positions, time_resolution_s=0.001)
+        yield BenchHandles(config, turntable, sensor, recorder, simbench)
+
+
+# Where the simulated operator puts the magnet for the n-th "move the magnet" prompt:
+# around the sub, 25 cm away, in the room (a disturbance the calibration must see through).
+_MAGNET_SPOTS = [(0.25, 0.0, 0.05), (0.0, 0.25, -0.05), (-0.2, -0.15, 0.0),
+                 (0.15, -0.2, 0.1), (-0.1, 0.22, -0.1)]
+
+
+def sim_operator(simbench: Any) -> AutoOperator:
+    """An operator for the simulated bench: it moves the magnet, fixes one to the collar
+    and re-clamps the sub when asked, by acting on the simulation's physics."""
+    from sim_drivers.sensor_physics import Magnet, Mounting
+
+    physics = simbench.physics
+    room_magnet: list[int] = []
+
+    def move_magnet(data: Mapping[str, Any]) -> None:
+        spot = _MAGNET_SPOTS[int(data.get("position", 0)) % len(_MAGNET_SPOTS)]
+        if not room_magnet:
+            room_magnet.append(physics.add_magnet(Magnet(spot, (0.0, 0.0, 0.3), "room")))
+        else:
+            physics.move_magnet(room_magnet[0], spot)
+
+    def fix_magnet(data: Mapping[str, Any]) -> None:
+        physics.add_magnet(Magnet((0.0, 0.06, 0.15), (0.0, 0.02, 0.0), "platform"))
+
+    def reclamp(data: Mapping[str, Any]) -> None:
+        roll = float(data.get("roll_deg", 0.0))
+        physics.set_mounting(Mounting(roll_deg=roll))
+
+    return AutoOperator({"move_magnet": move_magnet, "fix_magnet": fix_magnet,
+                         "reclamp": reclamp})
+
+
+def true_calibration(simbench: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The simulated sensor's true K and b (for reports on simulated runs only)."""
+    errors = simbench.physics.errors
+    return errors.K, errors.b

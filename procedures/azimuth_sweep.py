@@ -1,0 +1,48 @@
+"""The seed paper's turntable test: the sub turns at 6°/s about the azimuth axis, one
+revolution per magnet position, the operator moving the magnet between revolutions; then
+PSO, SO, ISO, lm and auto are compared on the data.
+
+The sub stands vertical (tilt 0), so this is a single-axis rotation about its z axis: the
+calibrator is expected to say the full model is not identified, and the honest measure is
+the heading against the table's encoder.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from bench.engine import RunContext
+from bench.procedure import Param, Procedure
+from procedures.common import compare_methods, parse_methods, prepare_table, revolution
+
+
+class AzimuthSweep(Procedure):
+    name = "azimuth-sweep"
+    version = "1.0"
+    summary = "the paper's 6°/s sweep with a magnet moved between revolutions"
+    parameters = {
+        "rate_deg_s": Param(6.0, "outer-axis rate during a revolution, deg/s", 0.1, 60.0),
+        "magnet_positions": Param(3, "revolutions, one per magnet position", 1, 12),
+        "methods": Param("pso,so,iso,lm,auto", "methods to compare, comma-separated"),
+        "seed": Param(0, "seed of the population optimisers"),
+        "population": Param(20, "population of pso/so/iso", 4, 500),
+        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+    }
+
+    def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
+        methods = parse_methods(params["methods"])
+        prepare_table(ctx, inner_deg=0.0)
+        n = params["magnet_positions"]
+        segments = []
+        for i in range(n):
+            ctx.prompt(f"Place the magnet at position {i + 1} of {n} near the sub",
+                       kind="move_magnet", position=i)
+            segment = f"rev {i + 1}"
+            revolution(ctx, segment, params["rate_deg_s"], fraction=i / (n + 1))
+            segments.append(segment)
+        samples = ctx.samples(segments)
+        ctx.log(f"{len(samples)} samples in {n} revolutions; comparing {', '.join(methods)}",
+                n / (n + 1))
+        revolutions = [ctx.samples([segment]) for segment in segments]
+        ctx.results = compare_methods(ctx, samples, methods, params["seed"],
+                                      params["population"], params["iterations"], revolutions)

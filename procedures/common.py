@@ -1,0 +1,115 @@
+"""Steps several procedures share: getting the table ready, one revolution, comparing the
+calibration methods, and the encoder-referenced heading check."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from bench import survey
+from bench.calibration import calibrate
+from bench.calibration.params import apply
+from bench.engine import RunContext
+from bench.samples import SampleSet
+from drivers.turntable import Axis
+
+ALL_METHODS = ("pso", "so", "iso", "lm", "auto")
+OUTER_ACCEL = 60.0  # deg/s², gentle for the sub and its cable
+
+
+def prepare_table(ctx: RunContext, inner_deg: float = 0.0) -> None:
+    """Enable and home both axes, then set the tilt."""
+    tt = ctx.turntable
+    ctx.step("enable the turntable", lambda: tt.enable(None))
+    if not tt.status().all_homed:
+        ctx.step("home both axes", lambda: tt.home(None, timeout_s=ctx.wall_timeout(120)))
+    set_tilt(ctx, inner_deg)
+
+
+def set_tilt(ctx: RunContext, inner_deg: float) -> None:
+    tt = ctx.turntable
+
+    def tilt() -> None:
+        tt.move_to(Axis.INNER, inner_deg)
+        tt.wait_in_position(Axis.INNER, ctx.wall_timeout(abs(inner_deg) / 20.0 + 10.0))
+
+    ctx.step(f"tilt to {inner_deg:g}°", tilt)
+
+
+def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
+               fraction: float | None = None) -> None:
+    """One full turn of the outer axis at ``rate_deg_s``, recorded as ``segment``."""
+    tt = ctx.turntable
+
+    def to_start() -> None:
+        tt.move_to(Axis.OUTER, 0.0)
+        tt.wait_in_position(Axis.OUTER, ctx.wall_timeout(30.0))
+
+    def turn() -> None:
+        with ctx.recording(segment):
+            tt.move_by(Axis.OUTER, 360.0, rate_deg_s, OUTER_ACCEL)
+            tt.wait_in_position(Axis.OUTER, ctx.wall_timeout(360.0 / rate_deg_s + 20.0))
+
+    ctx.step(f"{segment}: outer axis to 0°", to_start, fraction)
+    ctx.step(f"{segment}: one revolution at {rate_deg_s:g}°/s", turn, fraction)
+
+
+def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
+                    seed: int, population: int, iterations: int,
+                    revolutions: Sequence[SampleSet] = ()) -> dict[str, Any]:
+    """Every method on the same samples; each result stored with the run.
+
+    ``revolutions`` (turns about the sensor z axis) get the encoder-referenced heading
+    check, each with its own reference direction (a magnet moved between turns shifts it).
+    """
+    ref = ctx.reference
+    summary: dict[str, Any] = {}
+    for i, method in enumerate(methods):
+        ctx.progress(f"solving with {method}", i / max(len(methods), 1))
+        result = calibrate(samples, method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
+                           seed=seed, population=population, iterations=iterations)
+        ctx.store.add_result(ctx.run, result)
+        row = {"field_error_rms_uT": result.metrics["field_error_rms_uT"],
+               "identifiable": result.observability.identifiable, "model": result.model,
+               "runtime_s": result.runtime_s}
+        if revolutions:
+            row["heading_vs_encoder_rms_deg"] = heading_vs_encoder_rms(revolutions, result.K,
+                                                                       result.b)
+        summary[method] = row
+        ctx.log(f"{method}: field rms {row['field_error_rms_uT']:.3f} µT, "
+                f"{'identified' if row['identifiable'] else 'not identifiable'}"
+                + (f", heading vs encoder {row['heading_vs_encoder_rms_deg']:.3f}° rms"
+                   if "heading_vs_encoder_rms_deg" in row else ""))
+    return summary
+
+
+def parse_methods(text: str) -> tuple[str, ...]:
+    methods = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in methods if m not in ALL_METHODS]
+    if bad or not methods:
+        from bench.errors import UserInputError
+        raise UserInputError(f"--set methods={text}: choose from {', '.join(ALL_METHODS)}")
+    return methods
+
+
+def heading_vs_encoder_rms(revolutions: Sequence[SampleSet], K: np.ndarray,
+                           b: np.ndarray) -> float:
+    """How well the calibrated heading (paper eq. 1) follows the table's encoder.
+
+    On a turn about the sensor's z axis the heading equals ± the outer angle plus a
+    constant (the mounting, and the horizontal field's direction during that turn); the
+    constant per turn and the sign are fitted, what remains is the calibration's heading
+    error, measured against the encoder, not against the model.
+    """
+    best = np.inf
+    for sign in (1.0, -1.0):
+        errors = []
+        for rev in revolutions:
+            heading = survey.paper_heading_deg(apply(K, b, rev.m))
+            diff = np.radians(heading - sign * rev.outer_deg)
+            offset = np.angle(np.mean(np.exp(1j * diff)))
+            errors.append(np.degrees(np.angle(np.exp(1j * (diff - offset)))))
+        best = min(best, float(np.sqrt(np.mean(np.concatenate(errors) ** 2))))
+    return best

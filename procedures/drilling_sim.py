@@ -1,0 +1,63 @@
+"""The seed paper's simulated drilling run: the sub vertical, spun at 20 rad/s about its
+own axis, sampled at 20 Hz for 60 s, with a magnet fixed to the collar; then the methods
+are compared as in the sweep."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from bench.engine import RunContext
+from bench.procedure import Param, Procedure
+from drivers.turntable import Axis
+from procedures.common import compare_methods, parse_methods, prepare_table
+
+SPIN_ACCEL = 600.0  # deg/s²: 20 rad/s in about 2 s
+
+
+class DrillingSim(Procedure):
+    name = "drilling-sim"
+    version = "1.0"
+    summary = "the paper's drilling run: 20 rad/s spin, 20 Hz, 60 s, magnet on the collar"
+    parameters = {
+        "spin_rad_s": Param(20.0, "spin rate of the outer axis, rad/s", 0.1, 20.9),
+        "duration_s": Param(60.0, "recording time at rate, s", 1.0, 3600.0),
+        "methods": Param("pso,so,iso,lm,auto", "methods to compare, comma-separated"),
+        "seed": Param(0, "seed of the population optimisers"),
+        "population": Param(20, "population of pso/so/iso", 4, 500),
+        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+    }
+
+    def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
+        methods = parse_methods(params["methods"])
+        tt = ctx.turntable
+        ctx.prompt("Fix the magnet to the collar of the sub", kind="fix_magnet")
+        prepare_table(ctx, inner_deg=0.0)
+        rate = math.degrees(params["spin_rad_s"])
+
+        def spin_up() -> None:
+            tt.rotate(Axis.OUTER, rate, SPIN_ACCEL)
+            tt.wait_at_rate(Axis.OUTER, ctx.wall_timeout(rate / SPIN_ACCEL + 10.0))
+
+        ctx.step(f"spin up to {params['spin_rad_s']:g} rad/s", spin_up, 0.1)
+        wanted = int(round(params["duration_s"] * ctx.acquisition.rate_hz))
+
+        def record() -> None:
+            with ctx.recording("spin"):
+                ctx.acquisition.wait_samples("spin", wanted,
+                                             ctx.wall_timeout(params["duration_s"]))
+
+        ctx.step(f"record {params['duration_s']:g} s at rate", record, 0.2)
+
+        def spin_down() -> None:
+            tt.stop(Axis.OUTER)
+            tt.wait_stopped(Axis.OUTER, ctx.wall_timeout(rate / SPIN_ACCEL + 10.0))
+
+        ctx.step("spin down", spin_down, 0.8)
+        samples = ctx.samples(["spin"])
+        ctx.log(f"{len(samples)} samples at {params['spin_rad_s']:g} rad/s; comparing "
+                f"{', '.join(methods)}", 0.85)
+        # No encoder heading check here: at 20 rad/s a millisecond of timing is 1.1°, so it
+        # would measure the pairing, not the calibration (docs/timing.md).
+        ctx.results = compare_methods(ctx, samples, methods, params["seed"],
+                                      params["population"], params["iterations"])

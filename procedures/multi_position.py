@@ -1,0 +1,95 @@
+"""Full-attitude calibration on both turntable axes: a plan of tilts, each with one
+azimuth revolution, and re-clamping at other roll angles (the operator is asked).  The
+coverage of the field directions is checked before solving, and ``auto`` gives the lab's
+result (the other methods are stored beside it for comparison when asked for).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from bench.calibration.observability import rotation_axis
+from bench.engine import RunContext
+from bench.procedure import Param, Procedure
+from bench.samples import SampleSet
+from procedures.common import compare_methods, parse_methods, prepare_table, revolution, set_tilt
+
+SECTIONS = 80  # sphere sections for the coverage check (as ArduPilot's calibrator)
+
+
+class CoverageError(Exception):
+    """The plan did not turn the sub through enough field directions."""
+
+
+def field_direction_coverage(samples: SampleSet, sections: int = SECTIONS) -> float:
+    """Fraction of ``sections`` equal-area sphere sections that the raw field direction
+    visited (readings centred on their mean, a good enough centre for coverage)."""
+    d = samples.m - samples.m.mean(axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    k = np.arange(sections) + 0.5
+    z = 1 - 2 * k / sections
+    phi = np.pi * (1 + 5**0.5) * k
+    r = np.sqrt(1 - z * z)
+    centres = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    hit = np.unique(np.argmax(d @ centres.T, axis=1))
+    return len(hit) / sections
+
+
+class MultiPosition(Procedure):
+    name = "multi-position"
+    version = "1.0"
+    summary = "full-attitude calibration: tilts × azimuth revolutions × roll re-clamps"
+    parameters = {
+        "tilts_deg": Param((0.0, 45.0, 90.0, 135.0, 180.0), "tilts at roll 0", -180, 180),
+        "reclamp_rolls_deg": Param((90.0,), "further clamp rolls (each asks the operator)",
+                                   -180, 180),
+        "reclamp_tilts_deg": Param((45.0, 90.0, 135.0), "tilts after each re-clamp", -180, 180),
+        "rate_deg_s": Param(30.0, "outer-axis rate during a revolution, deg/s", 0.1, 120.0),
+        "min_coverage": Param(0.25, "fraction of sphere sections the field must visit", 0, 1),
+        "methods": Param("auto", "methods to solve with (auto is the lab's result)"),
+        "seed": Param(0, "seed of the population optimisers"),
+        "population": Param(20, "population of pso/so/iso", 4, 500),
+        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+    }
+
+    def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
+        methods = parse_methods(params["methods"])
+        if "auto" not in methods:
+            methods = (*methods, "auto")
+        plan = [(0.0, tilt) for tilt in params["tilts_deg"]]
+        for roll in params["reclamp_rolls_deg"]:
+            plan += [(roll, tilt) for tilt in params["reclamp_tilts_deg"]]
+        ctx.prompt("Clamp the sub at roll 0°", kind="reclamp", roll_deg=0.0)
+        prepare_table(ctx, inner_deg=plan[0][1] if plan else 0.0)
+        roll_now = 0.0
+        segments = []
+        for i, (roll, tilt) in enumerate(plan):
+            if roll != roll_now:
+                set_tilt(ctx, 0.0)
+                ctx.prompt(f"Re-clamp the sub at roll {roll:g}°", kind="reclamp",
+                           roll_deg=roll)
+                roll_now = roll
+            set_tilt(ctx, tilt)
+            segment = f"roll {roll:g} tilt {tilt:g}"
+            revolution(ctx, segment, params["rate_deg_s"], fraction=i / (len(plan) + 1))
+            segments.append(segment)
+        set_tilt(ctx, 0.0)
+        ctx.prompt("Clamp the sub back at roll 0°", kind="reclamp", roll_deg=0.0)
+        samples = ctx.samples(segments)
+        coverage = field_direction_coverage(samples)
+        planar = rotation_axis(samples.m, samples.g) is not None
+        ctx.log(f"coverage: the field visited {100 * coverage:.0f} % of {SECTIONS} sphere "
+                f"sections ({len(samples)} samples)")
+        if coverage < params["min_coverage"] or planar:
+            raise CoverageError(
+                f"coverage {100 * coverage:.0f} % is below {100 * params['min_coverage']:.0f} %"
+                + (" and the data rotate about one axis" if planar else "")
+                + "; add tilts or re-clamps to the plan")
+        ctx.results = compare_methods(ctx, samples, methods, params["seed"],
+                                      params["population"], params["iterations"])
+        ctx.results["coverage"] = coverage
+        if not ctx.results["auto"]["identifiable"]:
+            raise CoverageError("the data do not identify all 12 parameters; see the "
+                                "observability notes of the auto result")

@@ -1,0 +1,105 @@
+"""Verification pass: stations at known tilts and azimuths after calibration.  At each
+station the table stands still, the sub is averaged, and inclination, azimuth, total field
+and dip computed with the calibration are compared with the encoders and the reference
+field; each is stored as a measurement with its limit and verdict.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+
+from bench import survey
+from bench.calibration.params import apply
+from bench.engine import RunContext
+from bench.errors import UserInputError
+from bench.procedure import Param, Procedure
+from drivers.turntable import Axis
+from procedures.common import prepare_table, set_tilt
+
+
+class Verification(Procedure):
+    name = "verification"
+    version = "1.0"
+    summary = "stations at known attitudes checked against the encoders and the reference"
+    parameters = {
+        "calibration": Param("", "run id or uid whose auto result to verify "
+                                 "(default: the latest finished multi-position run)"),
+        "tilts_deg": Param((30.0, 60.0, 90.0), "station tilts (inclinations)", -180, 180),
+        "azimuths_deg": Param((0.0, 90.0, 180.0, 270.0), "station outer angles", 0, 360),
+        "samples_per_station": Param(20, "samples averaged at each station", 1, 10000),
+    }
+
+    def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
+        source, K, b = self._calibration(ctx, params["calibration"])
+        ctx.log(f"verifying the auto calibration of run {source}")
+        ctx.store.add_event(ctx.run, "info", "calibration under test",
+                            {"run": source, "K": K.tolist(), "b": b.tolist()})
+        tol = ctx.config.tolerances
+        ref = ctx.reference
+        bearing = ctx.config.turntable.outer_zero_bearing_deg
+        ctx.prompt("Clamp the sub at roll 0°", kind="reclamp", roll_deg=0.0)
+        prepare_table(ctx, inner_deg=params["tilts_deg"][0])
+        stations = list(itertools.product(params["tilts_deg"], params["azimuths_deg"]))
+        verdicts = []
+        tt = ctx.turntable
+        n = params["samples_per_station"]
+        for i, (tilt, azimuth) in enumerate(stations):
+            name = f"inc {tilt:g} az {azimuth:g}"
+            set_tilt(ctx, tilt)
+
+            def go(azimuth: float = azimuth) -> None:
+                tt.move_to(Axis.OUTER, azimuth)
+                tt.wait_in_position(Axis.OUTER, ctx.wall_timeout(40.0))
+
+            ctx.step(f"station {name}: outer to {azimuth:g}°", go, i / len(stations))
+
+            def hold(name: str = name) -> None:
+                with ctx.recording(f"station {name}"):
+                    ctx.acquisition.wait_samples(f"station {name}", n,
+                                                 ctx.wall_timeout(n / ctx.acquisition.rate_hz))
+
+            ctx.step(f"station {name}: record {n} samples", hold)
+            data = ctx.samples([f"station {name}"])
+            g = data.g.mean(axis=0)
+            B = apply(K, b, data.m.mean(axis=0)[None])[0]
+            expected_inc = abs(tilt)
+            expected_az = (bearing + azimuth + (180.0 if tilt < 0 else 0.0)
+                           - ref.declination_deg) % 360.0
+            checks = [
+                ("total field error", (survey.total(B) - ref.total_uT) * 1000.0, "nT",
+                 tol.total_field_nT),
+                ("dip error", survey.dip_deg(g, B) - ref.dip_deg, "deg", tol.dip_deg),
+                ("inclination error", survey.inclination_deg(g) - expected_inc, "deg",
+                 tol.inclination_deg),
+                ("azimuth error", survey.angle_diff_deg(survey.azimuth_deg(g, B), expected_az),
+                 "deg", tol.azimuth_deg),
+            ]
+            for label, value, unit, limit in checks:
+                verdict = "pass" if abs(value) <= limit else "fail"
+                verdicts.append(verdict)
+                ctx.store.add_measurement(ctx.run, label, float(value), unit, -limit, limit,
+                                          verdict, station=name)
+            ctx.log(f"station {name}: " + ", ".join(
+                f"{label} {float(value):+.3f} {unit}" for label, value, unit, _ in checks))
+        set_tilt(ctx, 0.0)
+        ctx.verdict = "pass" if all(v == "pass" for v in verdicts) else "fail"
+        failed = verdicts.count("fail")
+        ctx.results = {"verdict": ctx.verdict, "stations": len(stations),
+                       "checks": len(verdicts), "failed": failed, "calibration_run": source}
+        ctx.log(f"verification {ctx.verdict.upper()}: {len(verdicts) - failed} of "
+                f"{len(verdicts)} checks within limits", 1.0)
+
+    @staticmethod
+    def _calibration(ctx: RunContext, which: str) -> tuple[str, np.ndarray, np.ndarray]:
+        store = ctx.store
+        run = store.get_run(which) if which else store.latest_run("multi-position", "finished")
+        if run is None:
+            raise UserInputError("no finished multi-position run to verify; run "
+                                 "multi-position first or give --set calibration=RUN")
+        for result in store.results(run):
+            if result.method == "auto":
+                return run.uid, np.asarray(result.K), np.asarray(result.b)
+        raise UserInputError(f"run {run.uid} has no auto result to verify")
