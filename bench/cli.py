@@ -99,8 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=cmd_config_check)
 
     demo = sub.add_parser("demo", help="run every method on generated data and compare")
-    demo.add_argument("--seed", type=int, default=0, metavar="N")
-    demo.add_argument("--iterations", type=int, default=600, metavar="N")
+    demo.add_argument("--offline", action="store_true",
+                      help="only compare the methods on generated data, in memory")
+    demo.add_argument("--seed", type=int, default=0, metavar="N", help="with --offline")
+    demo.add_argument("--iterations", type=int, default=600, metavar="N",
+                      help="with --offline")
+    demo.add_argument("--speed", type=float, default=50.0, metavar="X",
+                      help="simulated seconds per wall second")
     demo.set_defaults(func=cmd_demo)
     return parser
 
@@ -255,9 +260,12 @@ def cmd_config_check(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from bench.demo import run_demo
+    from bench.demo import run_demo, run_offline_demo
 
-    print(run_demo(seed=args.seed, iterations=args.iterations))
+    if args.offline:
+        print(run_offline_demo(seed=args.seed, iterations=args.iterations))
+    else:
+        print(run_demo(speed=args.speed))
     return 0
 
 

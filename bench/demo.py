@@ -1,15 +1,113 @@
-"""``magbench demo`` before the bench exists: every method on generated data, compared."""
+"""``magbench demo``: the main job on the simulated bench, end to end.
+
+The simulated bench starts in-process (real Modbus TCP on loopback, a real pty); the
+paper's azimuth sweep with magnet moves, the full-attitude multi-position calibration and
+the verification pass run on it through the real drivers; everything goes to the store
+under ``./magbench-data/``.  ``--offline`` keeps the earlier in-memory comparison of the
+methods on generated data.
+"""
 
 from __future__ import annotations
 
+import io
+import time
+from pathlib import Path
+
+from bench.calibration.evaluation import parameter_errors
+from bench.config import BenchConfig, StoreConfig
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, model_field
+from bench.runner import ProgressPrinter, execute_on
+from bench.session import open_bench, sim_operator
+from bench.store import Store
+from procedures import get_procedure
 from reports.comparison import compare, format_table, noise_floor, uncalibrated_row
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 
 METHODS = ("pso", "so", "iso", "lm", "auto")
+DEMO_SPEED = 50.0
+DATA_DIR = Path("magbench-data")
 
 
-def run_demo(seed: int = 0, iterations: int = 600) -> str:
+def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool = False) -> str:
+    """Run the three procedures on one simulated bench; returns the summary text."""
+    start = time.monotonic()
+    data_dir.mkdir(parents=True, exist_ok=True)
+    config = BenchConfig(store=StoreConfig(path=str(data_dir / "magbench.sqlite")))
+    reference = config.reference_field()
+    progress = ProgressPrinter(io.StringIO() if quiet else None)
+    plan = [("azimuth-sweep", {}), ("multi-position", {}), ("verification", {})]
+    rows, written = [], []
+    with Store.open(config.store.path) as store, open_bench(config, sim=True,
+                                                           speed=speed) as bench:
+        operator = sim_operator(bench.sim)
+        for name, overrides in plan:
+            procedure = get_procedure(name)
+            params = procedure.resolve([f"{k}={v}" for k, v in overrides.items()])
+            summary = execute_on(bench, procedure, params, store, reference, operator,
+                                 "demo", progress)
+            rows.append((name, summary))
+            if store.get_run(summary.run.uid).sample_count:
+                csv = data_dir / f"{summary.run.uid}.csv"
+                store.export_csv(summary.run, csv)
+                written.append(csv)
+        truth_K, truth_b = bench.sim.physics.errors.K, bench.sim.physics.errors.b
+        lab = _lab_result(store, rows)
+    lines = [f"magbench demo on the simulated bench (speed ×{speed:g}), reference field "
+             f"{reference.total_uT:.3f} µT, dip {reference.dip_deg:.2f}° ({reference.source})",
+             "", f"{'procedure':15} {'run':16} {'status':9} result"]
+    for name, summary in rows:
+        lines.append(f"{name:15} {summary.run.uid:16} {summary.status:9} "
+                     f"{_headline(name, summary)}")
+    if lab is not None:
+        k_err, b_err = parameter_errors(lab.K, lab.b, truth_K, truth_b)
+        lines.append("")
+        lines.append(f"lab result (multi-position, auto) against the simulator's truth: "
+                     f"K within {100 * k_err:.3f} %, b within {b_err:.3f} µT")
+    sweep = dict(rows).get("azimuth-sweep")
+    if sweep is not None and sweep.results:
+        lines.append("")
+        lines.append("azimuth sweep, methods compared (heading against the encoder, "
+                     "one reference per revolution):")
+        for method, r in sweep.results.items():
+            lines.append(f"  {method:5} |B| rms {r['field_error_rms_uT']:7.3f} µT   heading "
+                         f"{r.get('heading_vs_encoder_rms_deg', float('nan')):7.3f}° rms   "
+                         f"{'identified' if r['identifiable'] else 'not identifiable'}")
+    lines.append("")
+    lines.append("wrote:")
+    lines.append(f"  {config.store.path} (the store: runs, samples, results, checks, audit)")
+    lines += [f"  {p}" for p in written]
+    lines.append(f"done in {time.monotonic() - start:.1f} s; `magbench runs` lists the runs, "
+                 "`magbench show RUN` shows one")
+    return "\n".join(lines)
+
+
+def _headline(name: str, summary) -> str:
+    r = summary.results
+    if summary.status != "finished":
+        return summary.outcome
+    if name == "verification":
+        return f"{summary.verdict.upper()}: {r['checks'] - r['failed']}/{r['checks']} checks"
+    auto = r.get("auto", {})
+    text = (f"auto: |B| rms {auto.get('field_error_rms_uT', float('nan')):.3f} µT, "
+            f"{'identified' if auto.get('identifiable') else 'not identifiable'}")
+    if "heading_vs_encoder_rms_deg" in auto:
+        text += f", heading {auto['heading_vs_encoder_rms_deg']:.3f}° rms"
+    if "coverage" in r:
+        text += f", coverage {100 * r['coverage']:.0f} %"
+    return text
+
+
+def _lab_result(store: Store, rows):
+    for name, summary in rows:
+        if name == "multi-position" and summary.status == "finished":
+            for result in store.results(summary.run):
+                if result.method == "auto":
+                    return result
+    return None
+
+
+def run_offline_demo(seed: int = 0, iterations: int = 600) -> str:
+    """Every method on generated data in memory, compared against the known truth."""
     ref = model_field(LAB_LAT_DEG, LAB_LON_DEG)
     sets = {
         "full-attitude": full_attitude(1200, seed, field_uT=ref.total_uT, dip_deg=ref.dip_deg),
@@ -25,3 +123,6 @@ def run_demo(seed: int = 0, iterations: int = 600) -> str:
             "angle rms: azimuth error (full attitude) or heading error in the rotation plane "
             "(single-axis sweep) against the simulated truth\n")
     return head + format_table(rows, floors)
+
+
+__all__ = ["run_demo", "run_offline_demo"]

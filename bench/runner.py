@@ -18,7 +18,7 @@ from bench.config import load_config
 from bench.engine import RunSummary, run_procedure
 from bench.errors import UserInputError
 from bench.operator import TerminalOperator
-from bench.session import SIM_SPEED, open_bench, sim_operator
+from bench.session import SIM_SPEED, BenchHandles, open_bench, sim_operator
 from bench.store import Store
 from procedures import get_procedure
 
@@ -74,14 +74,21 @@ def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, r
         if operator is None:
             operator = sim_operator(bench.sim) if sim and not interactive \
                 else TerminalOperator()
-        acquisition = Acquisition(store, bench.sensor, bench.recorder,
-                                  bench.config.sensor.rate_hz)
-        return run_procedure(
-            procedure, params, store=store, turntable=bench.turntable,
-            acquisition=acquisition, operator=operator, config=bench.config,
-            reference=reference, devices=describe(bench.sensor, bench.turntable),
-            operator_name=operator_name or getpass.getuser(),
-            progress=progress or ProgressPrinter(), sim=bench.sim)
+        return execute_on(bench, procedure, params, store, reference, operator,
+                          operator_name, progress)
+
+
+def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], store: Store,
+               reference: Any, operator: Any, operator_name: str | None = None,
+               progress: Any = None) -> RunSummary:
+    """One run on an open bench (several runs may share one)."""
+    acquisition = Acquisition(store, bench.sensor, bench.recorder, bench.config.sensor.rate_hz)
+    return run_procedure(
+        procedure, params, store=store, turntable=bench.turntable, acquisition=acquisition,
+        operator=operator, config=bench.config, reference=reference,
+        devices=describe(bench.sensor, bench.turntable),
+        operator_name=operator_name or getpass.getuser(),
+        progress=progress or ProgressPrinter(), sim=bench.sim)
 
 
 def format_summary(summary: RunSummary, store_path: Path) -> str:

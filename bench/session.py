@@ -96,23 +96,30 @@ def sim_operator(simbench: Any) -> AutoOperator:
 
     physics = simbench.physics
     room_magnet: list[int] = []
+    collar_magnets: list[int] = []
 
     def move_magnet(data: Mapping[str, Any]) -> None:
         spot = _MAGNET_SPOTS[int(data.get("position", 0)) % len(_MAGNET_SPOTS)]
-        if not room_magnet:
+        if not room_magnet or physics.magnets[room_magnet[0]].position_m[0] > 1e3:
+            room_magnet.clear()
             room_magnet.append(physics.add_magnet(Magnet(spot, (0.0, 0.0, 0.3), "room")))
         else:
             physics.move_magnet(room_magnet[0], spot)
 
     def fix_magnet(data: Mapping[str, Any]) -> None:
-        physics.add_magnet(Magnet((0.0, 0.06, 0.15), (0.0, 0.02, 0.0), "platform"))
+        collar_magnets.append(physics.add_magnet(
+            Magnet((0.0, 0.06, 0.15), (0.0, 0.02, 0.0), "platform")))
+
+    def remove_magnet(data: Mapping[str, Any]) -> None:
+        for index in room_magnet + collar_magnets:  # far away is as good as gone
+            physics.move_magnet(index, (1e4, 0.0, 0.0))
 
     def reclamp(data: Mapping[str, Any]) -> None:
         roll = float(data.get("roll_deg", 0.0))
         physics.set_mounting(Mounting(roll_deg=roll))
 
     return AutoOperator({"move_magnet": move_magnet, "fix_magnet": fix_magnet,
-                         "reclamp": reclamp})
+                         "remove_magnet": remove_magnet, "reclamp": reclamp})
 
 
 def true_calibration(simbench: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,13 @@ from typing import Any
 
 from bench.engine import RunContext
 from bench.procedure import Param, Procedure
-from procedures.common import compare_methods, parse_methods, prepare_table, revolution
+from procedures.common import (
+    compare_methods,
+    paired_samples,
+    parse_methods,
+    prepare_table,
+    revolution,
+)
 
 
 class AzimuthSweep(Procedure):
@@ -43,6 +49,7 @@ class AzimuthSweep(Procedure):
         samples = ctx.samples(segments)
         ctx.log(f"{len(samples)} samples in {n} revolutions; comparing {', '.join(methods)}",
                 n / (n + 1))
-        revolutions = [ctx.samples([segment]) for segment in segments]
+        ctx.prompt("Take the magnet away from the sub", kind="remove_magnet")
+        revolutions = [paired_samples(ctx, segment) for segment in segments]
         ctx.results = compare_methods(ctx, samples, methods, params["seed"],
                                       params["population"], params["iterations"], revolutions)

@@ -85,6 +85,17 @@ def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
     return summary
 
 
+def paired_samples(ctx: RunContext, segment: str) -> SampleSet:
+    """A segment's samples that have their table angles (a sample the encoder polls did
+    not bracket, e.g. while the table link hiccuped, is stored without them)."""
+    ctx.acquisition.flush()
+    rows = [r for r in ctx.store.sample_rows(ctx.run, [segment])
+            if r.outer_deg is not None and r.inner_deg is not None]
+    a = np.array([(r.t_device_s, r.gx, r.gy, r.gz, r.mx, r.my, r.mz, r.outer_deg, r.inner_deg)
+                  for r in rows], float).reshape(-1, 9)
+    return SampleSet(a[:, 0], a[:, 1:4], a[:, 4:7], outer_deg=a[:, 7], inner_deg=a[:, 8])
+
+
 def parse_methods(text: str) -> tuple[str, ...]:
     methods = tuple(m.strip() for m in text.split(",") if m.strip())
     bad = [m for m in methods if m not in ALL_METHODS]

@@ -54,6 +54,7 @@ class DrillingSim(Procedure):
             tt.wait_stopped(Axis.OUTER, ctx.wall_timeout(rate / SPIN_ACCEL + 10.0))
 
         ctx.step("spin down", spin_down, 0.8)
+        ctx.prompt("Take the magnet off the collar", kind="remove_magnet")
         samples = ctx.samples(["spin"])
         ctx.log(f"{len(samples)} samples at {params['spin_rad_s']:g} rad/s; comparing "
                 f"{', '.join(methods)}", 0.85)
