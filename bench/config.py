@@ -82,8 +82,8 @@ class TurntableConfig:
     baudrate: int = 19200
     device_id: int = 1
     map: str = ""
-    timeout_s: float = 0.5
-    retries: int = 2
+    timeout_s: float = 0.5  # per attempt; worst case for a call ≈ timeout × (retries + 1)
+    retries: int = 1
     outer_zero_bearing_deg: float = 0.0  # true bearing of the outer axis at 0° (surveyed)
 
 

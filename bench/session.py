@@ -18,7 +18,7 @@ import numpy as np
 from bench.config import BenchConfig, SensorConfig, TurntableConfig
 from bench.errors import UserInputError
 from bench.operator import AutoOperator
-from drivers.modbus_link import Endpoint
+from drivers.modbus_link import Endpoint, LinkTiming
 from drivers.modbus_turntable import ModbusTurntable
 from drivers.pairing import AngleRecorder
 from drivers.sensor_sub import SensorError, SensorSub
@@ -65,7 +65,8 @@ def open_bench(config: BenchConfig, sim: bool = False, speed: float = SIM_SPEED,
             # still means about one wall second of silence from the host.
             kwargs["watchdog_ms"] = int(min(60000, 1000 * simbench.clock.speed))
         try:
-            turntable = ModbusTurntable(endpoint(config.turntable),
+            timing = LinkTiming(config.turntable.timeout_s, config.turntable.retries)
+            turntable = ModbusTurntable(endpoint(config.turntable), timing=timing,
                                         device_id=config.turntable.device_id, **kwargs)
             turntable.connect()
         except TurntableError as exc:

@@ -336,8 +336,10 @@ def test_estop_stops_both_axes_at_once_and_needs_a_reset(bench: Bench,
     for base in (OUTER, INNER):  # no ramp: stopped at the very next read
         assert f32(regs, base + ACT_RATE) == 0.0
         assert not regs[base + STATUS] & (ENABLED | MOVING)
-    t = bench.clock.now()
-    assert bench.motion.angles_at(t) == bench.motion.angles_at(t - 0.01)
+    t1 = bench.clock.now()
+    while bench.clock.now() < t1 + 0.5:  # half a simulated second later: not a hair moved
+        time.sleep(0.002)
+    assert bench.motion.angles_at(bench.clock.now()) == bench.motion.angles_at(t1)
     write(client, OUTER + CONTROL, [ENABLE])
     regs = read_all(client)
     assert regs[OUTER + REJECT] == Reject.ESTOP and regs[OUTER + STATUS] & REJECTED

@@ -1,0 +1,158 @@
+"""The procedures end to end on the simulated bench: real drivers over real Modbus TCP and a
+real pty, checked against the simulator's truth and read back from the store.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import survey
+from bench.calibration.params import apply
+from bench.config import BenchConfig, StoreConfig
+from bench.operator import AutoOperator
+from bench.runner import execute_on
+from bench.session import BenchHandles, open_bench, sim_operator
+from bench.store import Store
+from procedures import get_procedure
+
+SPEED = 50.0
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[Store]:
+    with Store.open(tmp_path / "store.sqlite") as s:
+        yield s
+
+
+@pytest.fixture
+def bench(tmp_path: Path) -> Iterator[BenchHandles]:
+    config = BenchConfig(store=StoreConfig(path=str(tmp_path / "store.sqlite")))
+    with open_bench(config, sim=True, speed=SPEED) as handles:
+        yield handles
+
+
+def run(bench: BenchHandles, store: Store, name: str, *overrides: str, operator=None):
+    procedure = get_procedure(name)
+    params = procedure.resolve(list(overrides))
+    return execute_on(bench, procedure, params, store, bench.config.reference_field(),
+                      operator or sim_operator(bench.sim), "test", lambda m, f: None)
+
+
+def table_at_rest(bench: BenchHandles, timeout_s: float = 10.0) -> bool:
+    """Read back from the simulator itself: both axes standing still."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        snap = bench.sim.motion.snapshot()
+        if not any(ax.moving for ax in (snap.outer, snap.inner)):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def when_recording(bench: BenchHandles, store: Store, segment: str, n: int, action) -> None:
+    """Run ``action`` from a thread once ``n`` samples of ``segment`` are stored."""
+    def watch() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            runs = store.list_runs(1)
+            if runs and runs[0].status == "running":
+                rows = store.sample_rows(runs[0].ref, [segment])
+                if len(rows) >= n:
+                    action()
+                    return
+            time.sleep(0.02)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def test_azimuth_sweep_flags_single_axis_data_and_tracks_the_encoder(bench, store):
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=2", "methods=lm,auto",
+                  "iterations=20")
+    assert summary.status == "finished", summary.outcome
+    revolutions = store.sample_rows(summary.run, ["rev 1", "rev 2"])
+    assert 2350 <= len(revolutions) <= 2600  # two 60 s revolutions at 20 Hz
+    assert store.get_run(summary.run.uid).sample_count >= len(revolutions)
+    assert {r.method for r in store.results(summary.run)} == {"lm", "auto"}
+    auto = summary.results["auto"]
+    assert not auto["identifiable"] and auto["model"] == "planar"
+    assert auto["heading_vs_encoder_rms_deg"] < 0.4
+    kinds = [e.data.get("kind") for e in store.events(summary.run, kind="prompt")]
+    assert kinds.count("move_magnet") == 2 and "remove_magnet" in kinds
+    assert table_at_rest(bench)
+
+
+def test_multi_position_then_verification_reach_the_noise_floor(bench, store):
+    calib = run(bench, store, "multi-position")
+    assert calib.status == "finished", calib.outcome
+    assert calib.results["auto"]["identifiable"]
+    truth = bench.sim.physics.errors
+    auto = next(r for r in store.results(calib.run) if r.method == "auto")
+    np.testing.assert_allclose(auto.K, truth.K, atol=0.002)
+    np.testing.assert_allclose(auto.b, truth.b, atol=0.1)
+
+    check = run(bench, store, "verification", "samples_per_station=40")
+    assert check.status == "finished", check.outcome
+    assert check.verdict == "pass"
+    measurements = store.measurements(check.run)
+    assert len(measurements) == 4 * 12 and all(m.verdict == "pass" for m in measurements)
+    # The azimuth error of the stations against the encoders, with our calibration and with
+    # the simulator's true parameters (the noise floor), on the same stored samples.
+    ours, floor = [], []
+    for m in measurements:
+        if m.name != "azimuth error":
+            continue
+        data = store.samples(check.run, [f"station {m.station}"])
+        g = data.g.mean(axis=0)
+        expected = survey.azimuth_deg(g, apply(auto.K, auto.b, data.m.mean(axis=0)[None])[0]) \
+            - m.value
+        true_az = survey.azimuth_deg(g, apply(truth.K, truth.b, data.m.mean(axis=0)[None])[0])
+        ours.append(m.value)
+        floor.append(survey.angle_diff_deg(true_az, expected))
+    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
+    assert rms(ours) <= 1.1 * rms(floor) + 0.01, (rms(ours), rms(floor))
+
+
+def test_operator_abort_stops_the_table_and_keeps_the_data(bench, store):
+    operator = AutoOperator(sim_operator(bench.sim).handlers, abort_on=("move_magnet", 2))
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=3", "methods=lm",
+                  operator=operator)
+    assert summary.status == "aborted" and "operator abort" in summary.outcome
+    stored = store.get_run(summary.run.uid)
+    assert stored.status == "aborted"
+    assert len(store.sample_rows(summary.run, ["rev 1"])) > 1100
+    assert table_at_rest(bench)
+
+
+def test_an_estop_mid_sweep_stops_the_table_and_marks_the_run_aborted(bench, store):
+    when_recording(bench, store, "rev 1", 200, lambda: bench.sim.inject("estop"))
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm")
+    assert summary.status == "aborted" and "e-stop" in summary.outcome
+    assert table_at_rest(bench, timeout_s=2.0)
+    rows = store.sample_rows(summary.run, ["rev 1"])
+    assert 200 <= len(rows) < 1200
+    assert store.get_run(summary.run.uid).status == "aborted"
+
+
+def test_a_link_lost_mid_run_fails_cleanly_and_the_table_stops(bench, store):
+    when_recording(bench, store, "rev 1", 200, lambda: bench.sim.inject("link_drop"))
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm")
+    assert summary.status == "failed"
+    assert "lost link" in summary.outcome or "Link" in summary.outcome
+    assert store.get_run(summary.run.uid).status == "failed"
+    # nobody keeps the watchdog alive any more: the device stops the table by itself
+    assert table_at_rest(bench, timeout_s=10.0)
+    bench.sim.clear("link_drop")
+
+
+def test_a_sensor_unplugged_mid_run_fails_with_a_clear_message(bench, store):
+    when_recording(bench, store, "rev 1", 200, bench.sim.sensor.unplug)
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm")
+    assert summary.status == "failed"
+    assert "lost link" in summary.outcome and "sensor" in summary.outcome.lower()
+    assert table_at_rest(bench)
+    assert len(store.sample_rows(summary.run, ["rev 1"])) >= 200

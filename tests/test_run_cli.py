@@ -1,0 +1,101 @@
+"""`magbench run / runs / show / export / config check` as a technician types them."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bench.samples import load_csv
+from bench.store import Store
+
+MAGBENCH = [sys.executable, "-m", "bench.cli"]
+
+
+def magbench(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([*MAGBENCH, *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
+
+
+def one_error_line(out: subprocess.CompletedProcess) -> str:
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("magbench: error:"), out.stderr
+    assert "Traceback" not in out.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("args, words", [
+    (("run", "azimuth-swep", "--sim"), "unknown procedure"),
+    (("run", "azimuth-sweep", "--sim", "--set", "rate=6"), "no parameter 'rate'"),
+    (("run", "azimuth-sweep", "--sim", "--set", "rate_deg_s=fast"), "expected a number"),
+    (("run", "azimuth-sweep", "--sim", "--set", "rate_deg_s=600"), "must lie in"),
+    (("run", "azimuth-sweep", "--scenario", "x.toml"), "need --sim"),
+    (("show", "R-20990101-0001"), "no run"),
+])
+def test_mistakes_are_one_clear_line(tmp_path: Path, args, words) -> None:
+    assert words in one_error_line(magbench(*args, cwd=tmp_path))
+
+
+def test_a_bad_configuration_file_names_the_key(tmp_path: Path) -> None:
+    (tmp_path / "bench.toml").write_text("[turntable]\nprot = 5020\n")
+    line = one_error_line(magbench("run", "azimuth-sweep", "--sim", "--config", "bench.toml",
+                                   cwd=tmp_path))
+    assert "prot" in line and "port" in line
+    line = one_error_line(magbench("config", "check", "--config", "missing.toml",
+                                   cwd=tmp_path))
+    assert "missing.toml" in line
+
+
+def test_config_check_talks_to_the_simulated_bench(tmp_path: Path) -> None:
+    out = magbench("config", "check", "--sim", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "turntable: connected" in out.stdout and "sensor sub: MAGSUB-3X" in out.stdout
+
+
+def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Path) -> None:
+    proc = subprocess.Popen([*MAGBENCH, "run", "azimuth-sweep", "--sim", "--speed", "5",
+                             "--set", "methods=lm"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
+    db = tmp_path / "magbench-data" / "magbench.sqlite"
+    deadline = time.monotonic() + 60
+    stored = 0
+    try:
+        while stored < 100 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            if db.exists():
+                with sqlite3.connect(db) as conn, contextlib.suppress(sqlite3.OperationalError):
+                    stored = conn.execute("SELECT count(*) FROM samples WHERE segment = "
+                                          "'rev 1'").fetchone()[0]
+        assert stored >= 100, "the run never started recording"
+        time.sleep(1.0)
+        before_kill = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = magbench("runs", cwd=tmp_path)
+    assert out.returncode == 0
+    assert "interrupted" in out.stdout
+    with Store.open(db) as store:
+        run = store.list_runs(1)[0]
+        assert run.status == "interrupted"
+        rows = store.sample_rows(run.ref, ["rev 1"])
+        assert len(rows) >= stored
+        # the last stored sample arrived within a second of the kill
+        assert before_kill - rows[-1].t_host_s < 1.0
+    export = magbench("export", run.uid, "--csv", "rev1.csv", "--segment", "rev 1",
+                      cwd=tmp_path)
+    assert export.returncode == 0, export.stderr
+    assert len(load_csv(tmp_path / "rev1.csv")) == len(rows)
+    show = magbench("show", run.uid, cwd=tmp_path)
+    assert show.returncode == 0 and "interrupted" in show.stdout
