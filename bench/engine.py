@@ -129,8 +129,9 @@ class RunContext:
                 if answer != "retry" or attempt >= MAX_ATTEMPTS:
                     raise StepFailed(f"{name}: {exc}" + (f" ({attempt} attempts)"
                                                          if attempt > 1 else "")) from exc
-                with contextlib.suppress(Exception):
+                with contextlib.suppress(Exception):  # a fault leaves the axes disabled
                     self.turntable.fault_reset()
+                    self.turntable.enable(None)
                 attempt += 1
 
     @contextlib.contextmanager

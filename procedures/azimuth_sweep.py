@@ -44,8 +44,8 @@ class AzimuthSweep(Procedure):
             ctx.prompt(f"Place the magnet at position {i + 1} of {n} near the sub",
                        kind="move_magnet", position=i)
             segment = f"rev {i + 1}"
-            revolution(ctx, segment, params["rate_deg_s"], fraction=i / (n + 1))
-            segments.append(segment)
+            segments.append(revolution(ctx, segment, params["rate_deg_s"],
+                                       fraction=i / (n + 1)))
         samples = ctx.samples(segments)
         ctx.log(f"{len(samples)} samples in {n} revolutions; comparing {', '.join(methods)}",
                 n / (n + 1))

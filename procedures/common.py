@@ -39,21 +39,30 @@ def set_tilt(ctx: RunContext, inner_deg: float) -> None:
 
 
 def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
-               fraction: float | None = None) -> None:
-    """One full turn of the outer axis at ``rate_deg_s``, recorded as ``segment``."""
+               fraction: float | None = None) -> str:
+    """One full turn of the outer axis at ``rate_deg_s``, recorded as ``segment``.
+
+    A retried turn is recorded as ``segment (attempt N)`` so that the partial turn before
+    the fault stays apart; returns the label of the turn that completed.
+    """
     tt = ctx.turntable
+    attempts = 0
 
     def to_start() -> None:
         tt.move_to(Axis.OUTER, 0.0)
         tt.wait_in_position(Axis.OUTER, ctx.wall_timeout(30.0))
 
-    def turn() -> None:
-        with ctx.recording(segment):
+    def turn() -> str:
+        nonlocal attempts
+        attempts += 1
+        label = segment if attempts == 1 else f"{segment} (attempt {attempts})"
+        with ctx.recording(label):
             tt.move_by(Axis.OUTER, 360.0, rate_deg_s, OUTER_ACCEL)
             tt.wait_in_position(Axis.OUTER, ctx.wall_timeout(360.0 / rate_deg_s + 20.0))
+        return label
 
     ctx.step(f"{segment}: outer axis to 0°", to_start, fraction)
-    ctx.step(f"{segment}: one revolution at {rate_deg_s:g}°/s", turn, fraction)
+    return ctx.step(f"{segment}: one revolution at {rate_deg_s:g}°/s", turn, fraction)
 
 
 def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],

@@ -73,8 +73,8 @@ class MultiPosition(Procedure):
                 roll_now = roll
             set_tilt(ctx, tilt)
             segment = f"roll {roll:g} tilt {tilt:g}"
-            revolution(ctx, segment, params["rate_deg_s"], fraction=i / (len(plan) + 1))
-            segments.append(segment)
+            segments.append(revolution(ctx, segment, params["rate_deg_s"],
+                                       fraction=i / (len(plan) + 1)))
         set_tilt(ctx, 0.0)
         ctx.prompt("Clamp the sub back at roll 0°", kind="reclamp", roll_deg=0.0)
         samples = ctx.samples(segments)

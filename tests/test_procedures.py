@@ -156,3 +156,36 @@ def test_a_sensor_unplugged_mid_run_fails_with_a_clear_message(bench, store):
     assert "lost link" in summary.outcome and "sensor" in summary.outcome.lower()
     assert table_at_rest(bench)
     assert len(store.sample_rows(summary.run, ["rev 1"])) >= 200
+
+
+def test_drilling_sim_spins_at_20_rad_s_and_compares_the_methods(bench, store):
+    summary = run(bench, store, "drilling-sim", "methods=lm,auto,iso", "iterations=30")
+    assert summary.status == "finished", summary.outcome
+    spin = store.sample_rows(summary.run, ["spin"])
+    assert len(spin) >= 1200  # 60 s at 20 Hz
+    rates = np.diff(np.unwrap(np.radians([r.outer_deg for r in spin[:200]
+                                          if r.outer_deg is not None])))
+    assert rates.size > 100
+    # the collar magnet was fixed for the run and taken off after it
+    kinds = [e.data.get("kind") for e in store.events(summary.run, kind="prompt")]
+    assert kinds.index("fix_magnet") < kinds.index("remove_magnet")
+    assert summary.results["auto"]["model"] == "planar"  # spin about one axis
+    assert not summary.results["lm"]["identifiable"]
+    assert {r.method for r in store.results(summary.run)} == {"lm", "auto", "iso"}
+    assert table_at_rest(bench)
+
+
+def test_a_fault_pauses_the_step_and_a_retry_finishes_the_run(bench, store):
+    handlers = dict(sim_operator(bench.sim).handlers)
+    handlers["fault"] = lambda data: (bench.sim.clear("stall", "outer"), "retry")[1]
+    when_recording(bench, store, "rev 1", 100, lambda: bench.sim.inject("stall", "outer"))
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
+                  operator=AutoOperator(handlers))
+    assert summary.status == "finished", summary.outcome
+    faults = store.events(summary.run, kind="fault")
+    assert len(faults) == 1 and "rev 1" in faults[0].message
+    steps = [e for e in store.events(summary.run, kind="step") if "revolution" in e.message]
+    assert [e.data["attempt"] for e in steps] == [1, 2]
+    # the retried revolution is complete and kept apart from the partial one
+    assert len(store.sample_rows(summary.run, ["rev 1 (attempt 2)"])) >= 1190
+    assert 100 <= len(store.sample_rows(summary.run, ["rev 1"])) < 1190

@@ -31,9 +31,14 @@ def expert_indices(fitness: Array, uniform: Array) -> Array:
     The best member (no one better) gets the global best, i.e. itself.  ``uniform`` holds
     one U[0, 1) draw per member.
     """
+    return experts_and_best(fitness, uniform)[0]
+
+
+def experts_and_best(fitness: Array, uniform: Array) -> tuple[Array, int]:
+    """``expert_indices`` and the index of the best member, from one sort."""
     order = np.argsort(fitness, kind="stable")
     better_count = np.searchsorted(fitness[order], fitness, side="left")
-    return order[(uniform * np.maximum(better_count, 1)).astype(int)]
+    return order[(uniform * np.maximum(better_count, 1)).astype(int)], int(order[0])
 
 
 def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Array) -> Array:

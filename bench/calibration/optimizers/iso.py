@@ -41,7 +41,7 @@ from bench.calibration.optimizers.base import (
     OptimizerResult,
     PopulationObjective,
     clip_,
-    expert_indices,
+    experts_and_best,
 )
 
 
@@ -101,8 +101,13 @@ class _Draws:
     vertical: Array  # T×N bool
     m_dim: Array  # T×N
     n_dim: Array  # T×N
-    eps2: Array  # T×N
-    weight_n: Array  # T×N: (I2 − ε2) or (1 − ε2)
+    # eq. 17 on normalised dimensions, z_m' = ε2 z_m + w z_n with w = (I2 − ε2) or (1 − ε2),
+    # written on raw values as z_m' = a·x_m + c·x_n + d, then x_m' = lb_m + span_m·z_m'
+    coef_m: Array  # T×N: a
+    coef_n: Array  # T×N: c
+    shift: Array  # T×N: d
+    lb_m: Array  # T×N
+    span_m: Array  # T×N
     practice_scale: Array  # T×N×D: eq. 9 as x·scale + shift
     practice_shift: Array  # T×N×D
 
@@ -118,8 +123,11 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
     r = rng.random((T, n, dim))
     local = (u[:, :, 7] < 0.5)[:, :, None]
     m_dim = (u[:, :, 8] * dim).astype(int)
+    n_dim = (m_dim + 1 + (u[:, :, 9] * (dim - 1)).astype(int)) % dim
     eps2 = u[:, :, 10]
     weight_n = (2.0 * u[:, :, 11] - 1.0 - eps2) if options.vertical == "paper" else 1.0 - eps2
+    span = ub - lb
+    coef_m, coef_n = eps2 / span[m_dim], weight_n / span[n_dim]
     return _Draws(
         explore=(u[:, :, 0] > 0.5)[:, :, None],
         signed_r=np.where(u[:, :, 2] < 0.5, -1.0, 1.0) * u[:, :, 1],
@@ -128,9 +136,12 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
         horizontal_gain=np.where(crossing, eps1 + c1, 1.0),
         vertical=u[:, :, 6] < options.p_vertical,
         m_dim=m_dim,
-        n_dim=(m_dim + 1 + (u[:, :, 9] * (dim - 1)).astype(int)) % dim,
-        eps2=eps2,
-        weight_n=weight_n,
+        n_dim=n_dim,
+        coef_m=coef_m,
+        coef_n=coef_n,
+        shift=-coef_m * lb[m_dim] - coef_n * lb[n_dim],
+        lb_m=lb[m_dim],
+        span_m=span[m_dim],
         # x + (1 − 2r)/t·x  or  x + (lb + r(ub − lb))/t
         practice_scale=np.where(local, 1.0 + (1.0 - 2.0 * r) / t, 1.0),
         practice_shift=np.where(local, 0.0, (lb + r * (ub - lb)) / t),
@@ -155,8 +166,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     for k in range(iterations):
         # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
         # random strictly better members, E_prey the best.
-        best = int(np.argmin(fx))
-        experts = expert_indices(fx, draws.expert_u[k])
+        experts, best = experts_and_best(fx, draws.expert_u[k])
         dz = x[successor] - x
         dp = x[best] - x
         dist_sq = np.maximum((dp * dp) @ norm_sq, options.distance_floor)
@@ -168,7 +178,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         partner = x[draws.partner[k]]
         cand = partner + draws.horizontal_gain[k] * (cand - partner)
         # ... and vertical between two dimensions of the same member (eq. 17).
-        _vertical_crossover(cand, lb, span, inv_span, rows, draws, k)
+        _vertical_crossover(cand, rows, draws, k)
         # Members with r ≤ 0.5 practise instead (eq. 9).
         practice = x * draws.practice_scale[k] + draws.practice_shift[k]
         cand = clip_(np.where(draws.explore[k], cand, practice), lb, ub)
@@ -182,14 +192,13 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
                            time.perf_counter() - start, seed)
 
 
-def _vertical_crossover(cand: Array, lb: Array, span: Array, inv_span: Array, rows: Array,
-                        draws: _Draws, k: int) -> None:
+def _vertical_crossover(cand: Array, rows: Array, draws: _Draws, k: int) -> None:
     """Eq. 17 in place: on the chosen rows dimension m takes a blend with dimension n,
-    computed on dimensions normalised to [0, 1]."""
-    m_dim, n_dim = draws.m_dim[k], draws.n_dim[k]
-    lb_m, span_m = lb[m_dim], span[m_dim]
+    computed on dimensions normalised to [0, 1] (coefficients prepared in ``_draw``)."""
+    m_dim = draws.m_dim[k]
     xm = cand[rows, m_dim]
-    blended = (draws.eps2[k] * (xm - lb_m) / span_m
-               + draws.weight_n[k] * (cand[rows, n_dim] - lb[n_dim]) * inv_span[n_dim])
+    blended = draws.coef_m[k] * xm + draws.coef_n[k] * cand[rows, draws.n_dim[k]]
+    blended += draws.shift[k]
     np.minimum(np.maximum(blended, 0.0, out=blended), 1.0, out=blended)
-    cand[rows, m_dim] = np.where(draws.vertical[k], lb_m + blended * span_m, xm)
+    cand[rows, m_dim] = np.where(draws.vertical[k], draws.lb_m[k] + blended * draws.span_m[k],
+                                 xm)
