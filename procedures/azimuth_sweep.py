@@ -19,6 +19,7 @@ from procedures.common import (
     parse_methods,
     prepare_table,
     revolution,
+    solver_parameters,
 )
 
 
@@ -29,10 +30,7 @@ class AzimuthSweep(Procedure):
     parameters = {
         "rate_deg_s": Param(6.0, "outer-axis rate during a revolution, deg/s", 0.1, 60.0),
         "magnet_positions": Param(3, "revolutions, one per magnet position", 1, 12),
-        "methods": Param("pso,so,iso,lm,auto", "methods to compare, comma-separated"),
-        "seed": Param(0, "seed of the population optimisers"),
-        "population": Param(20, "population of pso/so/iso", 4, 500),
-        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+        **solver_parameters(),
     }
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:

@@ -12,10 +12,21 @@ from bench import survey
 from bench.calibration import calibrate
 from bench.calibration.params import apply
 from bench.engine import RunContext
+from bench.procedure import Param
 from bench.samples import SampleSet
 from drivers.turntable import Axis
 
 ALL_METHODS = ("pso", "so", "iso", "lm", "auto")
+
+
+def solver_parameters(methods: str = "pso,so,iso,lm,auto") -> dict[str, Param]:
+    """The parameters of the method comparison, shared by the procedures that solve."""
+    return {
+        "methods": Param(methods, "methods to compare, comma-separated"),
+        "seed": Param(0, "seed of the population optimisers"),
+        "population": Param(20, "population of pso/so/iso", 4, 500),
+        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+    }
 OUTER_ACCEL = 60.0  # deg/s², gentle for the sub and its cable
 
 

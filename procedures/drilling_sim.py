@@ -10,7 +10,7 @@ from typing import Any
 from bench.engine import RunContext
 from bench.procedure import Param, Procedure
 from drivers.turntable import Axis
-from procedures.common import compare_methods, parse_methods, prepare_table
+from procedures.common import compare_methods, parse_methods, prepare_table, solver_parameters
 
 SPIN_ACCEL = 600.0  # deg/s²: 20 rad/s in about 2 s
 
@@ -22,10 +22,7 @@ class DrillingSim(Procedure):
     parameters = {
         "spin_rad_s": Param(20.0, "spin rate of the outer axis, rad/s", 0.1, 20.9),
         "duration_s": Param(60.0, "recording time at rate, s", 1.0, 3600.0),
-        "methods": Param("pso,so,iso,lm,auto", "methods to compare, comma-separated"),
-        "seed": Param(0, "seed of the population optimisers"),
-        "population": Param(20, "population of pso/so/iso", 4, 500),
-        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+        **solver_parameters(),
     }
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:

@@ -14,7 +14,14 @@ from bench.calibration.observability import rotation_axis
 from bench.engine import RunContext
 from bench.procedure import Param, Procedure
 from bench.samples import SampleSet
-from procedures.common import compare_methods, parse_methods, prepare_table, revolution, set_tilt
+from procedures.common import (
+    compare_methods,
+    parse_methods,
+    prepare_table,
+    revolution,
+    set_tilt,
+    solver_parameters,
+)
 
 SECTIONS = 80  # sphere sections for the coverage check (as ArduPilot's calibrator)
 
@@ -48,10 +55,7 @@ class MultiPosition(Procedure):
         "reclamp_tilts_deg": Param((45.0, 90.0, 135.0), "tilts after each re-clamp", -180, 180),
         "rate_deg_s": Param(30.0, "outer-axis rate during a revolution, deg/s", 0.1, 120.0),
         "min_coverage": Param(0.25, "fraction of sphere sections the field must visit", 0, 1),
-        "methods": Param("auto", "methods to solve with (auto is the lab's result)"),
-        "seed": Param(0, "seed of the population optimisers"),
-        "population": Param(20, "population of pso/so/iso", 4, 500),
-        "iterations": Param(600, "iterations of pso/so/iso", 1, 100000),
+        **solver_parameters("auto"),  # auto is the lab's result; others beside it
     }
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:

@@ -18,6 +18,7 @@ from sim_drivers.physics import (
     STANDARD_GRAVITY,
     SensorErrors,
     body_to_earth,
+    dipole_field,
     earth_field_ned,
     gravity_ned,
     random_rotations,
@@ -67,15 +68,6 @@ def full_attitude(n: int = 1200, seed: int = 0, truth: SensorErrors | None = Non
                         disturbed=np.zeros(n, bool))
 
 
-def _dipole_field(moment_Am2: Array, r_m: Array) -> Array:
-    """Field of a point dipole (µT) at offsets r (N×3, metres)."""
-    mu0_4pi = 1e-7
-    d = np.linalg.norm(r_m, axis=1, keepdims=True)
-    r_hat = r_m / d
-    B_T = mu0_4pi * (3 * r_hat * (r_hat @ moment_Am2)[:, None] - moment_Am2) / d**3
-    return B_T * 1e6
-
-
 def single_axis_sweep(n: int = 1200, seed: int = 0, truth: SensorErrors | None = None,
                       field_uT: float = LAB_FIELD_UT, dip_deg: float = LAB_DIP_DEG,
                       rate_deg_s: float = 6.0, magnet_moves: int = 0,
@@ -104,7 +96,7 @@ def single_axis_sweep(n: int = 1200, seed: int = 0, truth: SensorErrors | None =
             pos *= 0.25 / np.linalg.norm(pos)  # 25 cm away, in the room frame
             r_body = np.einsum("nji,j->ni", C[idx], -pos)
             moment_body = np.einsum("nji,j->ni", C[idx], moment)
-            disturbance[idx] = np.array([_dipole_field(mb, rb[None])[0]
+            disturbance[idx] = np.array([dipole_field(mb, rb[None])[0]
                                          for mb, rb in zip(moment_body, r_body, strict=True)])
             disturbed[idx] = True
     B, G, m, g = _measure(C, truth, field_uT, dip_deg, rng, disturbance)

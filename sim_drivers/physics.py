@@ -100,3 +100,12 @@ class SensorErrors:
 
     def field_from_raw(self, m: ArrayLike) -> Array:
         return (np.asarray(m, float) - self.b) @ self.K.T
+
+
+def dipole_field(moment_Am2: Array, r_m: Array) -> Array:
+    """Field of a point dipole (µT) at offsets r (N×3, metres)."""
+    mu0_4pi = 1e-7
+    d = np.linalg.norm(r_m, axis=1, keepdims=True)
+    r_hat = r_m / d
+    B_T = mu0_4pi * (3 * r_hat * (r_hat @ moment_Am2)[:, None] - moment_Am2) / d**3
+    return B_T * 1e6

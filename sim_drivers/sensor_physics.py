@@ -33,10 +33,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, ReferenceField, model_field
-from sim_drivers.datasets import _dipole_field
 from sim_drivers.physics import (
     STANDARD_GRAVITY,
     SensorErrors,
+    dipole_field,
     earth_field_ned,
     gravity_ned,
     rot_x,
@@ -326,9 +326,9 @@ class SensorPhysics:
         for mag in self._magnets:
             if mag.frame == "platform":
                 r_body, m_body = C_mT @ -mag.position_m, C_mT @ mag.moment_Am2
-                total += _dipole_field(m_body, r_body[None])[0]
+                total += dipole_field(m_body, r_body[None])[0]
             else:
-                B_room = _dipole_field(mag.moment_Am2, -mag.position_m[None])[0]
+                B_room = dipole_field(mag.moment_Am2, -mag.position_m[None])[0]
                 total += to_body(C, B_room)
         return total
 
