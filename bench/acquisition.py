@@ -158,4 +158,6 @@ def describe(sensor: SensorSub, turntable: Any) -> dict[str, Any]:
     ident = sensor.identify()
     return {"sensor": {"model": ident.model, "serial": ident.serial,
                        "firmware": ident.firmware, "protocol": ident.protocol},
-            "turntable": getattr(turntable, "identity", lambda: {})()}
+            "turntable": {"endpoint": str(turntable.link.endpoint),
+                          "register_map": turntable.map.path.name,
+                          "map_version": turntable.map.version}}

@@ -99,3 +99,32 @@ def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Pat
     assert len(load_csv(tmp_path / "rev1.csv")) == len(rows)
     show = magbench("show", run.uid, cwd=tmp_path)
     assert show.returncode == 0 and "interrupted" in show.stdout
+
+
+def test_ctrl_c_mid_run_stops_and_records_an_aborted_run(tmp_path: Path) -> None:
+    proc = subprocess.Popen([*MAGBENCH, "run", "azimuth-sweep", "--sim", "--speed", "5",
+                             "--set", "methods=lm"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
+    db = tmp_path / "magbench-data" / "magbench.sqlite"
+    deadline = time.monotonic() + 60
+    stored = 0
+    try:
+        while stored < 50 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            if db.exists():
+                with sqlite3.connect(db) as conn, contextlib.suppress(sqlite3.OperationalError):
+                    stored = conn.execute("SELECT count(*) FROM samples WHERE segment = "
+                                          "'rev 1'").fetchone()[0]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130
+    assert "Traceback" not in err
+    with Store.open(db) as store:
+        run = store.list_runs(1)[0]
+        assert run.status == "aborted" and "Ctrl-C" in run.outcome
+        assert run.devices["turntable"]["map_version"] == 1
+        assert len(store.sample_rows(run.ref, ["rev 1"])) >= stored
