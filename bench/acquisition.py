@@ -43,6 +43,7 @@ class Acquisition:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
+        self._paused = False
 
     # --- lifecycle ---------------------------------------------------------------------
     def start(self, run: RunRef) -> None:
@@ -55,7 +56,8 @@ class Acquisition:
     def stop(self) -> None:
         """Stop streaming, store what is left (angles where the recording has them)."""
         try:
-            self.sensor.stop_streaming()
+            if not self._paused:
+                self.sensor.stop_streaming()
         finally:
             self._stop.set()
             if self._thread is not None:
@@ -67,9 +69,20 @@ class Acquisition:
 
     # --- what procedures use -----------------------------------------------------------
     def set_segment(self, label: str | None) -> None:
-        """Samples sampled from now on belong to ``label`` (None: between segments)."""
+        """Samples sampled from now on belong to ``label`` (None: between segments);
+        a paused stream starts again for a segment."""
+        if label is not None and self._paused:
+            self.sensor.start_streaming()
+            self._paused = False
         with self._cond:
             self._switches.append((time.monotonic(), label))
+
+    def pause(self) -> None:
+        """Stop the stream while nothing is measured (e.g. while solving); the next
+        ``set_segment`` starts it again."""
+        if not self._paused:
+            self.sensor.stop_streaming()
+            self._paused = True
 
     def wait_samples(self, segment: str, n: int, timeout_s: float) -> None:
         """Block until ``n`` samples of ``segment`` are stored (or the link fails)."""

@@ -84,6 +84,7 @@ def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
     ``revolutions`` (turns about the sensor z axis) get the encoder-referenced heading
     check, each with its own reference direction (a magnet moved between turns shifts it).
     """
+    ctx.acquisition.pause()  # nothing to measure while solving
     ref = ctx.reference
     summary: dict[str, Any] = {}
     for i, method in enumerate(methods):
