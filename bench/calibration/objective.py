@@ -80,7 +80,7 @@ class PaperObjective:
         coef = np.empty((len(K), 10))
         coef[:, :6] = A.reshape(-1, 9)[:, _QUADRIC_INDEX]
         coef[:, 6:9] = -2.0 * np.matmul(K.transpose(0, 2, 1), Kb[:, :, None])[:, :, 0]
-        coef[:, 9] = np.einsum("pi,pi->p", Kb, Kb) - self.field_uT**2
+        coef[:, 9] = (Kb * Kb).sum(axis=1) - self.field_uT**2
         r = coef @ self._phi_t
         np.abs(r, out=r)
         return r @ self.weights
@@ -91,7 +91,7 @@ class PaperObjective:
         d[:, 9:] = -Kb
         spread = d @ self._penalty_root
         offset = d @ self._psi_mean - self.dot_ref
-        mean_sq = np.einsum("pi,pi->p", spread, spread) + offset * offset
+        mean_sq = (spread * spread).sum(axis=1) + offset * offset
         return self._penalty_scale * np.sqrt(mean_sq)
 
     def plain(self, population: ArrayLike) -> Array:
