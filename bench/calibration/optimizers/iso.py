@@ -94,15 +94,15 @@ class _Draws:
     that depends on the population, which keeps an iteration to a few dozen array ops."""
 
     explore: Array  # T×N×1 bool: r > 0.5 explores, else practises
-    signed_r: Array  # T×N: V·r of eq. 13–14
+    signed_r: Array  # T×N: V·r/(4π) of eq. 13–14
     expert_u: Array  # T×N: uniform draw picking the expert
     partner: Array  # T×N: index of the horizontal-crossover partner
     horizontal_gain: Array  # T×N×D: ε1 + c1 where crossing (eq. 16 rearranged), else 1
-    vertical: Array  # T×N bool
-    m_dim: Array  # T×N
-    n_dim: Array  # T×N
     # eq. 17 on normalised dimensions, z_m' = ε2 z_m + w z_n with w = (I2 − ε2) or (1 − ε2),
-    # written on raw values as z_m' = a·x_m + c·x_n + d, then x_m' = lb_m + span_m·z_m'
+    # written on raw values as z_m' = a·x_m + c·x_n + d, then x_m' = lb_m + span_m·z_m';
+    # rows not crossed get a = 1/span_m, c = 0, d = −lb_m/span_m, which leaves x_m as it is.
+    flat_m: Array  # T×N: index of (row, m) in the flattened population
+    flat_n: Array  # T×N
     coef_m: Array  # T×N: a
     coef_n: Array  # T×N: c
     shift: Array  # T×N: d
@@ -127,16 +127,18 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
     eps2 = u[:, :, 10]
     weight_n = (2.0 * u[:, :, 11] - 1.0 - eps2) if options.vertical == "paper" else 1.0 - eps2
     span = ub - lb
-    coef_m, coef_n = eps2 / span[m_dim], weight_n / span[n_dim]
+    crossed = u[:, :, 6] < options.p_vertical
+    coef_m = np.where(crossed, eps2, 1.0) / span[m_dim]
+    coef_n = np.where(crossed, weight_n, 0.0) / span[n_dim]
+    rows = np.arange(n) * dim
     return _Draws(
         explore=(u[:, :, 0] > 0.5)[:, :, None],
-        signed_r=np.where(u[:, :, 2] < 0.5, -1.0, 1.0) * u[:, :, 1],
+        signed_r=np.where(u[:, :, 2] < 0.5, -1.0, 1.0) * u[:, :, 1] / (4.0 * np.pi),
         expert_u=u[:, :, 3],
         partner=(np.arange(n) + 1 + (u[:, :, 4] * (n - 1)).astype(int)) % n,
         horizontal_gain=np.where(crossing, eps1 + c1, 1.0),
-        vertical=u[:, :, 6] < options.p_vertical,
-        m_dim=m_dim,
-        n_dim=n_dim,
+        flat_m=rows + m_dim,
+        flat_n=rows + n_dim,
         coef_m=coef_m,
         coef_n=coef_n,
         shift=-coef_m * lb[m_dim] - coef_n * lb[n_dim],
@@ -170,7 +172,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         dz = x[successor] - x
         dp = x[best] - x
         dist_sq = np.maximum((dp * dp) @ norm_sq, options.distance_floor)
-        intensity = draws.signed_r[k] * ((dz * dz) @ norm_sq) / (4.0 * np.pi * dist_sq)
+        intensity = draws.signed_r[k] * ((dz * dz) @ norm_sq) / dist_sq
         np.minimum(intensity, cap, out=intensity)
         np.maximum(intensity, -cap, out=intensity)
         cand = x[experts] + intensity[:, None] * x[best]
@@ -178,7 +180,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         partner = x[draws.partner[k]]
         cand = partner + draws.horizontal_gain[k] * (cand - partner)
         # ... and vertical between two dimensions of the same member (eq. 17).
-        _vertical_crossover(cand, rows, draws, k)
+        _vertical_crossover(cand, draws, k)
         # Members with r ≤ 0.5 practise instead (eq. 9).
         practice = x * draws.practice_scale[k] + draws.practice_shift[k]
         cand = clip_(np.where(draws.explore[k], cand, practice), lb, ub)
@@ -192,13 +194,11 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
                            time.perf_counter() - start, seed)
 
 
-def _vertical_crossover(cand: Array, rows: Array, draws: _Draws, k: int) -> None:
+def _vertical_crossover(cand: Array, draws: _Draws, k: int) -> None:
     """Eq. 17 in place: on the chosen rows dimension m takes a blend with dimension n,
     computed on dimensions normalised to [0, 1] (coefficients prepared in ``_draw``)."""
-    m_dim = draws.m_dim[k]
-    xm = cand[rows, m_dim]
-    blended = draws.coef_m[k] * xm + draws.coef_n[k] * cand[rows, draws.n_dim[k]]
+    blended = draws.coef_m[k] * cand.take(draws.flat_m[k])
+    blended += draws.coef_n[k] * cand.take(draws.flat_n[k])
     blended += draws.shift[k]
     np.minimum(np.maximum(blended, 0.0, out=blended), 1.0, out=blended)
-    cand[rows, m_dim] = np.where(draws.vertical[k], draws.lb_m[k] + blended * draws.span_m[k],
-                                 xm)
+    cand.put(draws.flat_m[k], draws.lb_m[k] + blended * draws.span_m[k])
