@@ -60,26 +60,37 @@ def test_config_check_talks_to_the_simulated_bench(tmp_path: Path) -> None:
     assert "turntable: connected" in out.stdout and "sensor sub: MAGSUB-3X" in out.stdout
 
 
-def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Path) -> None:
-    proc = subprocess.Popen([*MAGBENCH, "run", "azimuth-sweep", "--sim", "--speed", "5",
-                             "--set", "methods=lm"], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL,
+def start_sweep(tmp_path: Path) -> subprocess.Popen:
+    """A slow simulated sweep (speed 5) in its own process, as a technician starts it."""
+    return subprocess.Popen([*MAGBENCH, "run", "azimuth-sweep", "--sim", "--speed", "5",
+                             "--set", "methods=lm"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
-    db = tmp_path / "magbench-data" / "magbench.sqlite"
-    deadline = time.monotonic() + 60
+
+
+def wait_until_recording(db: Path, n: int, timeout_s: float = 60.0) -> int:
+    """Samples of the first revolution in the store, once there are at least ``n``."""
+    deadline = time.monotonic() + timeout_s
     stored = 0
+    while stored < n and time.monotonic() < deadline:
+        time.sleep(0.2)
+        if db.exists():
+            with sqlite3.connect(db) as conn, contextlib.suppress(sqlite3.OperationalError):
+                stored = conn.execute("SELECT count(*) FROM samples WHERE segment = "
+                                      "'rev 1'").fetchone()[0]
+    assert stored >= n, "the run never started recording"
+    return stored
+
+
+def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Path) -> None:
+    proc = start_sweep(tmp_path)
+    db = tmp_path / "magbench-data" / "magbench.sqlite"
     try:
-        while stored < 100 and time.monotonic() < deadline:
-            time.sleep(0.2)
-            if db.exists():
-                with sqlite3.connect(db) as conn, contextlib.suppress(sqlite3.OperationalError):
-                    stored = conn.execute("SELECT count(*) FROM samples WHERE segment = "
-                                          "'rev 1'").fetchone()[0]
-        assert stored >= 100, "the run never started recording"
-        time.sleep(1.0)
+        stored = wait_until_recording(db, 100)
+        time.sleep(1.0)  # let it record on: the store must keep all but the last second
         before_kill = time.monotonic()
         proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
+        proc.communicate(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -102,20 +113,10 @@ def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Pat
 
 
 def test_ctrl_c_mid_run_stops_and_records_an_aborted_run(tmp_path: Path) -> None:
-    proc = subprocess.Popen([*MAGBENCH, "run", "azimuth-sweep", "--sim", "--speed", "5",
-                             "--set", "methods=lm"], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
+    proc = start_sweep(tmp_path)
     db = tmp_path / "magbench-data" / "magbench.sqlite"
-    deadline = time.monotonic() + 60
-    stored = 0
     try:
-        while stored < 50 and time.monotonic() < deadline:
-            time.sleep(0.2)
-            if db.exists():
-                with sqlite3.connect(db) as conn, contextlib.suppress(sqlite3.OperationalError):
-                    stored = conn.execute("SELECT count(*) FROM samples WHERE segment = "
-                                          "'rev 1'").fetchone()[0]
+        stored = wait_until_recording(db, 50)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
     finally:
