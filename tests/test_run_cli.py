@@ -129,3 +129,17 @@ def test_ctrl_c_mid_run_stops_and_records_an_aborted_run(tmp_path: Path) -> None
         assert run.status == "aborted" and "Ctrl-C" in run.outcome
         assert run.devices["turntable"]["map_version"] == 1
         assert len(store.sample_rows(run.ref, ["rev 1"])) >= stored
+
+
+def test_no_turntable_at_the_configured_address_is_one_clear_line(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    (tmp_path / "bench.toml").write_text(f"[turntable]\nport = {port}\n")
+    line = one_error_line(magbench("run", "azimuth-sweep", "--config", "bench.toml",
+                                   cwd=tmp_path))
+    assert f"127.0.0.1:{port}" in line and "[turntable]" in line
+    assert not (tmp_path / "magbench-data" / "magbench.sqlite").exists() or \
+        "running" not in magbench("runs", cwd=tmp_path).stdout
