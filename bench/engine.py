@@ -176,8 +176,8 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
                                  f"v{procedure.version} started")
     status, outcome = "finished", "completed"
     interrupted: BaseException | None = None
-    acquisition.start(run)
     try:
+        acquisition.start(run)
         procedure.run(ctx, dict(params))
     except BaseException as exc:  # every way out ends here: stop first, then record
         status, outcome = _classify(exc)
