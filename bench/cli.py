@@ -16,6 +16,7 @@ from bench import __version__
 from bench.errors import UserInputError
 
 EXIT_USAGE = 2
+EXIT_DEVICE = 1
 
 
 def _date(text: str) -> dt.date:
@@ -284,6 +285,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("magbench: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if not type(exc).__module__.startswith("drivers."):
+            raise
+        # a device that fails outside a run (a run records its own failures)
+        print(f"magbench: device error: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
 
 
 if __name__ == "__main__":

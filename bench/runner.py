@@ -20,6 +20,7 @@ from bench.errors import UserInputError
 from bench.operator import TerminalOperator
 from bench.session import SIM_SPEED, BenchHandles, open_bench, sim_operator
 from bench.store import Store
+from drivers.sensor_sub import SensorError
 from procedures import get_procedure
 
 EXIT_FAILED, EXIT_ABORTED = 1, 3
@@ -83,10 +84,14 @@ def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], stor
                progress: Any = None) -> RunSummary:
     """One run on an open bench (several runs may share one)."""
     acquisition = Acquisition(store, bench.sensor, bench.recorder, bench.config.sensor.rate_hz)
+    try:
+        devices = describe(bench.sensor, bench.turntable)
+    except SensorError as exc:
+        raise UserInputError(f"sensor sub: {exc}; check its cable and [sensor] port") from None
     return run_procedure(
         procedure, params, store=store, turntable=bench.turntable, acquisition=acquisition,
         operator=operator, config=bench.config, reference=reference,
-        devices=describe(bench.sensor, bench.turntable),
+        devices=devices,
         operator_name=operator_name or getpass.getuser(),
         progress=progress or ProgressPrinter(), sim=bench.sim)
 

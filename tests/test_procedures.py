@@ -15,6 +15,7 @@ import pytest
 from bench import survey
 from bench.calibration.params import apply
 from bench.config import BenchConfig, StoreConfig
+from bench.errors import UserInputError
 from bench.operator import AutoOperator
 from bench.runner import execute_on
 from bench.session import BenchHandles, open_bench, sim_operator
@@ -189,3 +190,10 @@ def test_a_fault_pauses_the_step_and_a_retry_finishes_the_run(bench, store):
     # the retried revolution is complete and kept apart from the partial one
     assert len(store.sample_rows(summary.run, ["rev 1 (attempt 2)"])) >= 1190
     assert 100 <= len(store.sample_rows(summary.run, ["rev 1"])) < 1190
+
+
+def test_a_sensor_gone_before_the_run_starts_is_a_clear_error_and_no_run(bench, store):
+    bench.sim.sensor.unplug()
+    with pytest.raises(UserInputError, match="sensor sub"):
+        run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm")
+    assert store.list_runs() == []
