@@ -56,6 +56,8 @@ class SimulatedBench:
             autostart=sc.autostart, drop_probability=sc.drop_probability,
             corrupt_probability=sc.corrupt_probability)
         self.addresses: BenchAddresses | None = None
+        self._closing = threading.Event()
+        self._fault_thread: threading.Thread | None = None
 
     def start(self) -> BenchAddresses:
         self._thread.start()
@@ -70,7 +72,18 @@ class SimulatedBench:
         if self.scenario.stuck_axis is not None:
             self.sensor.stick_axis(_AXES[self.scenario.stuck_axis])
         self.addresses = BenchAddresses(HOST, port, sensor_path, rtu_path)
+        if self.scenario.turntable_faults:
+            self._fault_thread = threading.Thread(target=self._inject_scheduled,
+                                                  name="sim-faults", daemon=True)
+            self._fault_thread.start()
         return self.addresses
+
+    def _inject_scheduled(self) -> None:
+        """The scenario's turntable faults, each at its simulated time."""
+        for fault in self.scenario.turntable_faults:
+            if not self.clock.sleep_until(fault.t_s, self._closing):
+                return
+            self.inject(fault.fault, fault.axis, fault.duration_s)
 
     def inject(self, fault: str, axis: Any = None, duration_s: float | None = None) -> None:
         """A turntable fault (see ``TurntableSimulator.inject``), from any thread."""
@@ -86,6 +99,9 @@ class SimulatedBench:
         return self._run(in_loop())
 
     def close(self) -> None:
+        self._closing.set()
+        if self._fault_thread is not None:
+            self._fault_thread.join(timeout=5)
         self.sensor.stop()
         if self._thread.is_alive():
             try:

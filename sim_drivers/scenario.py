@@ -42,6 +42,12 @@ mounting and faults.  Every section and key is optional; no file gives the defau
     serial_drop_probability = 0.0   # per frame
     serial_corrupt_probability = 0.0  # per byte
     stuck_axis = "y"                # a magnetometer axis frozen from the start
+
+    [[turntable_faults]]            # at simulated t_s: link_drop, stall, following_error,
+    t_s = 45.0                      # estop, interlock or local (TurntableSimulator.inject)
+    fault = "stall"
+    axis = "outer"                  # for stall and following_error
+    duration_s = 5.0                # optional: cleared after this long (simulated)
 """
 
 from __future__ import annotations
@@ -69,12 +75,24 @@ from sim_drivers.sensor_physics import (
 )
 
 _TOP = {"speed", "seed", "lab", "sensor", "mount", "thermal", "accel", "quantisation",
-        "magnets", "magnet_moves", "faults"}
+        "magnets", "magnet_moves", "faults", "turntable_faults"}
 _LAB = {"lat_deg", "lon_deg", "alt_m", "date", "field_uT", "dip_deg", "declination_deg"}
 _SENSOR = {"rate_hz", "autostart", "K", "b", "mag_noise_uT", "accel_noise_ms2",
            "outer_zero_true_bearing_deg"}
 _MOVE = {"t_s", "magnet", "position_m", "moment_Am2"}
 _FAULTS = {"serial_drop_probability", "serial_corrupt_probability", "stuck_axis"}
+_TABLE_FAULT = {"t_s", "fault", "axis", "duration_s"}
+TABLE_FAULTS = ("link_drop", "stall", "following_error", "estop", "interlock", "local")
+
+
+@dataclass(frozen=True)
+class TableFault:
+    """A turntable fault the simulated bench injects at simulated time ``t_s``."""
+
+    t_s: float
+    fault: str
+    axis: str | None = None
+    duration_s: float | None = None
 
 
 @dataclass
@@ -99,6 +117,7 @@ class Scenario:
     drop_probability: float = 0.0
     corrupt_probability: float = 0.0
     stuck_axis: str | None = None
+    turntable_faults: list[TableFault] = field(default_factory=list)
 
     def physics(self) -> SensorPhysics:
         return SensorPhysics(reference=self.reference, errors=self.errors,
@@ -167,6 +186,18 @@ def scenario_from_dict(doc: dict[str, Any]) -> Scenario:
     sc.stuck_axis = faults.get("stuck_axis")
     if sc.stuck_axis not in (None, "x", "y", "z"):
         raise ValueError(f"[faults] stuck_axis must be x, y or z, got {sc.stuck_axis!r}")
+    for i, item in enumerate(doc.get("turntable_faults", [])):
+        _check_keys(item, _TABLE_FAULT, f"[[turntable_faults]] #{i}")
+        fault = TableFault(float(item["t_s"]), str(item["fault"]), item.get("axis"),
+                           None if "duration_s" not in item else float(item["duration_s"]))
+        if fault.fault not in TABLE_FAULTS:
+            raise ValueError(f"[[turntable_faults]] #{i}: fault must be one of "
+                             f"{', '.join(TABLE_FAULTS)}, got {fault.fault!r}")
+        if fault.fault in ("stall", "following_error") and fault.axis not in ("outer", "inner"):
+            raise ValueError(f"[[turntable_faults]] #{i}: {fault.fault} needs axis = "
+                             "'outer' or 'inner'")
+        sc.turntable_faults.append(fault)
+    sc.turntable_faults.sort(key=lambda f: f.t_s)
     return sc
 
 

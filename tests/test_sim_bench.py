@@ -173,3 +173,34 @@ def test_a_scenario_sets_magnets_faults_and_errors(tmp_path: Path) -> None:
                 port.read(4096)
         c = bench.sensor.counters()
         assert 0.35 < c.frames_dropped / c.frames_sampled < 0.65
+
+
+def test_a_scenario_schedules_turntable_faults_in_simulated_time(tmp_path: Path) -> None:
+    path = tmp_path / "faults.toml"
+    path.write_text("[[turntable_faults]]\nt_s = 2.0\nfault = 'estop'\n")
+    sc = load_scenario(path)
+    assert [(f.t_s, f.fault) for f in sc.turntable_faults] == [(2.0, "estop")]
+    with SimulatedBench(sc, speed=20) as bench:
+        client = ModbusTcpClient(bench.addresses.modbus_host, port=bench.addresses.modbus_port,
+                                 timeout=2, retries=1)
+        assert client.connect()
+        try:
+            deadline = time.monotonic() + 5
+            status = 0
+            while not status & 0b1000 and time.monotonic() < deadline:  # ESTOP_OPEN (bit 3)
+                status = client.read_holding_registers(1, count=1, device_id=1).registers[0]
+                time.sleep(0.01)
+            assert status & 0b1000
+            assert bench.clock.now() >= 2.0
+        finally:
+            client.close()
+
+
+def test_a_turntable_fault_needs_a_known_name_and_an_axis(tmp_path: Path) -> None:
+    path = tmp_path / "faults.toml"
+    path.write_text("[[turntable_faults]]\nt_s = 1.0\nfault = 'stall'\n")
+    with pytest.raises(UserInputError, match="needs axis"):
+        load_scenario(path)
+    path.write_text("[[turntable_faults]]\nt_s = 1.0\nfault = 'melt'\n")
+    with pytest.raises(UserInputError, match="fault must be one of"):
+        load_scenario(path)
