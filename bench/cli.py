@@ -100,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--sim", action="store_true", help="test against the simulated bench")
     check.set_defaults(func=cmd_config_check)
 
+    console = sub.add_parser("console", help="the technician's console (Textual)")
+    console.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
+    console.add_argument("--speed", type=float, default=50.0, metavar="X",
+                         help="speed of the simulated bench")
+    console.add_argument("--hardware", action="store_true",
+                         help="start with the configured hardware instead of the simulator")
+    console.set_defaults(func=cmd_console)
+
     demo = sub.add_parser("demo", help="run every method on generated data and compare")
     demo.add_argument("--offline", action="store_true",
                       help="only compare the methods on generated data, in memory")
@@ -259,6 +267,14 @@ def cmd_config_check(args: argparse.Namespace) -> int:
     from bench.runner import check_config
 
     return check_config(args.config, args.sim)
+
+
+def cmd_console(args: argparse.Namespace) -> int:
+    from bench.config import load_config
+    from bench.console.app import MagbenchConsole
+
+    MagbenchConsole(load_config(args.config), sim=not args.hardware, speed=args.speed).run()
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

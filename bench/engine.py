@@ -10,6 +10,7 @@ to retry the step or abort, so a fault never corrupts the data already taken.
 from __future__ import annotations
 
 import contextlib
+import threading
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,9 +41,12 @@ class RunSummary:
     verdict: str | None = None  # pass / fail for verification runs
 
 
-def _classify(exc: BaseException) -> tuple[str, str]:
+def _classify(exc: BaseException, stop_requested: bool = False) -> tuple[str, str]:
     """(status, outcome) for an exception that ended a run."""
     name = type(exc).__name__
+    if stop_requested:
+        return "aborted", f"operator abort: stopped by the operator ({name}: {exc})" \
+            if not isinstance(exc, OperatorAbort) else f"operator abort: {exc}"
     if isinstance(exc, OperatorAbort):
         return "aborted", f"operator abort: {exc}"
     if isinstance(exc, KeyboardInterrupt):
@@ -65,7 +69,7 @@ class RunContext:
     def __init__(self, run: RunRef, store: Store, turntable: Any, acquisition: Any,
                  operator: Operator, config: BenchConfig, reference: ReferenceField,
                  params: Mapping[str, Any], progress: Progress | None = None,
-                 sim: Any = None) -> None:
+                 sim: Any = None, stop: threading.Event | None = None) -> None:
         self.run = run
         self.store = store
         self.turntable = turntable
@@ -80,6 +84,7 @@ class RunContext:
         self.speed = float(sim.clock.speed) if sim is not None else 1.0
         self.results: dict[str, Any] = {}
         self.verdict: str | None = None
+        self.stop = stop or threading.Event()  # set by a console's abort button
 
     # --- record ------------------------------------------------------------------------
     def log(self, message: str, fraction: float | None = None, kind: str = "info") -> None:
@@ -113,12 +118,14 @@ class RunContext:
         """Run one step; a device fault pauses the run and asks the operator."""
         attempt = 1
         while True:
+            if self.stop.is_set():
+                raise OperatorAbort("stopped by the operator")
             self.store.add_event(self.run, "step", name, {"attempt": attempt})
             self._progress(name, fraction)
             try:
                 return action()
             except Exception as exc:
-                if type(exc).__name__ not in RECOVERABLE:
+                if type(exc).__name__ not in RECOVERABLE or self.stop.is_set():
                     raise
                 safe_stop(self.turntable, self)
                 self.store.add_event(self.run, "fault", f"{name}: {exc}",
@@ -166,12 +173,17 @@ def safe_stop(turntable: Any, ctx: RunContext | None = None) -> bool:
 def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Store,
                   turntable: Any, acquisition: Any, operator: Operator, config: BenchConfig,
                   reference: ReferenceField, devices: Mapping[str, Any], operator_name: str,
-                  progress: Progress | None = None, sim: Any = None) -> RunSummary:
-    """Run ``procedure`` and record it; never returns with the table moving."""
+                  progress: Progress | None = None, sim: Any = None,
+                  stop: threading.Event | None = None) -> RunSummary:
+    """Run ``procedure`` and record it; never returns with the table moving.
+
+    ``stop``, when set from another thread (a console's abort), ends the run as aborted at
+    the next step; the caller also stops the table so that a running wait ends at once.
+    """
     run = store.create_run(procedure.name, procedure.version, dict(params), config.snapshot(),
                            dict(devices), operator_name)
     ctx = RunContext(run, store, turntable, acquisition, operator, config, reference, params,
-                     progress, sim)
+                     progress, sim, stop)
     store.add_event(run, "info", f"magbench {__version__}: {procedure.name} "
                                  f"v{procedure.version} started")
     status, outcome = "finished", "completed"
@@ -180,7 +192,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
         acquisition.start(run)
         procedure.run(ctx, dict(params))
     except BaseException as exc:  # every way out ends here: stop first, then record
-        status, outcome = _classify(exc)
+        status, outcome = _classify(exc, ctx.stop.is_set())
         if status == "failed":
             store.add_event(run, "error", outcome, {"traceback": traceback.format_exc()})
         if isinstance(exc, KeyboardInterrupt):

@@ -81,7 +81,7 @@ def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, r
 
 def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], store: Store,
                reference: Any, operator: Any, operator_name: str | None = None,
-               progress: Any = None) -> RunSummary:
+               progress: Any = None, stop: Any = None) -> RunSummary:
     """One run on an open bench (several runs may share one)."""
     acquisition = Acquisition(store, bench.sensor, bench.recorder, bench.config.sensor.rate_hz)
     try:
@@ -93,7 +93,7 @@ def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], stor
         operator=operator, config=bench.config, reference=reference,
         devices=devices,
         operator_name=operator_name or getpass.getuser(),
-        progress=progress or ProgressPrinter(), sim=bench.sim)
+        progress=progress or ProgressPrinter(), sim=bench.sim, stop=stop)
 
 
 def format_summary(summary: RunSummary, store_path: Path) -> str:

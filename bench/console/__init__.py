@@ -1,0 +1,1 @@
+"""The technician's console (Textual): pick a procedure, run it, answer its prompts."""

@@ -1,0 +1,73 @@
+"""The console driven as a technician would: pick, set parameters, start, answer, abort."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from bench.config import BenchConfig, StoreConfig
+from bench.console.app import MagbenchConsole
+from bench.console.operator import AskScreen
+from bench.store import Store
+
+
+def make_app(tmp_path: Path) -> MagbenchConsole:
+    return MagbenchConsole(BenchConfig(store=StoreConfig(path=str(tmp_path / "s.sqlite"))),
+                           sim=True, speed=50.0)
+
+
+async def wait_for(pilot, condition, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        await pilot.pause(0.05)
+
+
+def test_a_sweep_runs_from_the_console_with_its_prompts_answered(tmp_path: Path) -> None:
+    import asyncio
+
+    async def scenario() -> None:
+        app = make_app(tmp_path)
+        async with app.run_test(size=(140, 40)) as pilot:
+            app.query_one("#params").value = "magnet_positions=1 methods=lm iterations=10"
+            await pilot.click("#start")
+            answered = 0
+            while app.last_summary is None:
+                await wait_for(pilot, lambda: isinstance(app.screen, AskScreen)
+                               or app.last_summary is not None)
+                if isinstance(app.screen, AskScreen):
+                    await pilot.click("#answer-0")
+                    answered += 1
+            assert answered == 2  # place the magnet, then take it away
+            assert app.last_summary.status == "finished", app.last_summary.outcome
+            await wait_for(pilot, lambda: not app.query_one("#start").disabled)
+        with Store.open(tmp_path / "s.sqlite") as store:
+            run = store.list_runs(1)[0]
+            assert run.status == "finished" and run.operator == "console"
+
+    asyncio.run(scenario())
+
+
+def test_abort_in_the_console_stops_the_table_and_records_an_aborted_run(tmp_path: Path
+                                                                         ) -> None:
+    import asyncio
+
+    async def scenario() -> None:
+        app = make_app(tmp_path)
+        async with app.run_test(size=(140, 40)) as pilot:
+            app.query_one("#params").value = "magnet_positions=1 methods=lm"
+            await pilot.click("#start")
+            await wait_for(pilot, lambda: isinstance(app.screen, AskScreen))
+            await pilot.click("#answer-0")  # the magnet is placed: the revolution starts
+            await wait_for(pilot, lambda: app.bench is not None and app.bench.sim.motion
+                           .snapshot().outer.moving)
+            sim = app.bench.sim
+            await pilot.press("a")
+            await wait_for(pilot, lambda: app.last_summary is not None)
+            assert app.last_summary.status == "aborted"
+            assert "operator abort" in app.last_summary.outcome
+            snap = sim.motion.snapshot()
+            assert not snap.outer.moving and not snap.inner.moving
+
+    asyncio.run(scenario())
