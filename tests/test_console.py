@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from textual.widgets import Button
+
 from bench.config import BenchConfig, StoreConfig
 from bench.console.app import MagbenchConsole
 from bench.console.operator import AskScreen
@@ -17,11 +19,27 @@ def make_app(tmp_path: Path) -> MagbenchConsole:
 
 
 async def wait_for(pilot, condition, timeout_s: float = 60.0) -> None:
+    """Poll ``condition`` while the app runs; a timeout fails the test (and closing the
+    app then ends the run, so nothing is left waiting)."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
             raise AssertionError("timed out")
         await pilot.pause(0.05)
+
+
+def dialog_ready(app: MagbenchConsole) -> bool:
+    screen = app.screen
+    return isinstance(screen, AskScreen) and bool(screen.query("#answer-0"))
+
+
+async def answer_first(pilot, app: MagbenchConsole) -> None:
+    """Press the first answer of the open dialog, once it is on screen, and wait for it
+    to close."""
+    await wait_for(pilot, lambda: dialog_ready(app))
+    dialog = app.screen
+    dialog.query_one("#answer-0", Button).press()  # a click lands only once laid out
+    await wait_for(pilot, lambda: app.screen is not dialog)
 
 
 def test_a_sweep_runs_from_the_console_with_its_prompts_answered(tmp_path: Path) -> None:
@@ -31,13 +49,13 @@ def test_a_sweep_runs_from_the_console_with_its_prompts_answered(tmp_path: Path)
         app = make_app(tmp_path)
         async with app.run_test(size=(140, 40)) as pilot:
             app.query_one("#params").value = "magnet_positions=1 methods=lm iterations=10"
-            await pilot.click("#start")
+            assert not app.query_one("#start").disabled
+            app.query_one("#start", Button).press()
             answered = 0
             while app.last_summary is None:
-                await wait_for(pilot, lambda: isinstance(app.screen, AskScreen)
-                               or app.last_summary is not None)
-                if isinstance(app.screen, AskScreen):
-                    await pilot.click("#answer-0")
+                await wait_for(pilot, lambda: dialog_ready(app) or app.last_summary is not None)
+                if app.last_summary is None:
+                    await answer_first(pilot, app)
                     answered += 1
             assert answered == 2  # place the magnet, then take it away
             assert app.last_summary.status == "finished", app.last_summary.outcome
@@ -46,7 +64,7 @@ def test_a_sweep_runs_from_the_console_with_its_prompts_answered(tmp_path: Path)
             run = store.list_runs(1)[0]
             assert run.status == "finished" and run.operator == "console"
 
-    asyncio.run(scenario())
+    asyncio.run(asyncio.wait_for(scenario(), 150))  # a hang fails, it never blocks CI
 
 
 def test_abort_in_the_console_stops_the_table_and_records_an_aborted_run(tmp_path: Path
@@ -57,9 +75,8 @@ def test_abort_in_the_console_stops_the_table_and_records_an_aborted_run(tmp_pat
         app = make_app(tmp_path)
         async with app.run_test(size=(140, 40)) as pilot:
             app.query_one("#params").value = "magnet_positions=1 methods=lm"
-            await pilot.click("#start")
-            await wait_for(pilot, lambda: isinstance(app.screen, AskScreen))
-            await pilot.click("#answer-0")  # the magnet is placed: the revolution starts
+            app.query_one("#start", Button).press()
+            await answer_first(pilot, app)  # the magnet is placed: the revolution starts
             await wait_for(pilot, lambda: app.bench is not None and app.bench.sim.motion
                            .snapshot().outer.moving)
             sim = app.bench.sim
@@ -70,4 +87,4 @@ def test_abort_in_the_console_stops_the_table_and_records_an_aborted_run(tmp_pat
             snap = sim.motion.snapshot()
             assert not snap.outer.moving and not snap.inner.moving
 
-    asyncio.run(scenario())
+    asyncio.run(asyncio.wait_for(scenario(), 150))  # a hang fails, it never blocks CI

@@ -6,6 +6,7 @@ table at once, so a running move ends and the engine records the run as aborted.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from typing import Any
 
@@ -66,6 +67,14 @@ class MagbenchConsole(App):
     def on_mount(self) -> None:
         self.query_one("#procedures", OptionList).highlighted = 0
 
+    def on_unmount(self) -> None:
+        """Closing the console ends a run still going (the engine stops the table)."""
+        self.stop_signal.set()
+        bench = self.bench
+        if bench is not None:
+            with contextlib.suppress(Exception):  # the run's own teardown stops it again
+                bench.turntable.stop_all()
+
     # --- actions -----------------------------------------------------------------------
     def on_button_pressed(self, event: Button.Pressed) -> None:
         if event.button.id == "start":
@@ -118,7 +127,8 @@ class MagbenchConsole(App):
                 effects = sim_operator(bench.sim) if sim else None
                 summary = execute_on(bench, procedure, params, store,
                                      self.config.reference_field(),
-                                     ConsoleOperator(self, effects), "console",
+                                     ConsoleOperator(self, effects, self.stop_signal),
+                                     "console",
                                      self._progress_from_worker, stop=self.stop_signal)
                 self.last_summary = summary
                 self.call_from_thread(self._log, format_summary(summary, store.path))

@@ -52,8 +52,10 @@ class AskScreen(ModalScreen[str]):
 
 
 class ConsoleOperator:
-    def __init__(self, app: App, effects: AutoOperator | None = None) -> None:
+    def __init__(self, app: App, effects: AutoOperator | None = None,
+                 stop: threading.Event | None = None) -> None:
         self.app, self.effects = app, effects
+        self.stop = stop or threading.Event()  # set when the console aborts or closes
 
     def _ask(self, message: str, answers: Sequence[str]) -> str:
         done = threading.Event()
@@ -64,7 +66,9 @@ class ConsoleOperator:
             done.set()
 
         self.app.call_from_thread(self.app.push_screen, AskScreen(message, answers), answered)
-        done.wait()
+        while not done.wait(0.1):
+            if self.stop.is_set():  # the console closed or aborted: nobody will answer
+                raise OperatorAbort("the console stopped the run while a question was open")
         if box["answer"] == ABORT:
             raise OperatorAbort("aborted at a prompt in the console")
         return box["answer"]
