@@ -69,6 +69,9 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
         lines.append("azimuth sweep, methods compared (heading against the encoder, "
                      "one reference per revolution):")
         for method, r in sweep.results.items():
+            if "error" in r:
+                lines.append(f"  {method:5} no solution: {r['error']}")
+                continue
             lines.append(f"  {method:5} |B| rms {r['field_error_rms_uT']:7.3f} µT   heading "
                          f"{r.get('heading_vs_encoder_rms_deg', float('nan')):7.3f}° rms   "
                          f"{'identified' if r['identifiable'] else 'not identifiable'}")
@@ -88,6 +91,8 @@ def _headline(name: str, summary) -> str:
     if name == "verification":
         return f"{summary.verdict.upper()}: {r['checks'] - r['failed']}/{r['checks']} checks"
     auto = r.get("auto", {})
+    if "error" in auto:
+        return f"auto: no solution: {auto['error']}"
     text = (f"auto: |B| rms {auto.get('field_error_rms_uT', float('nan')):.3f} µT, "
             f"{'identified' if auto.get('identifiable') else 'not identifiable'}")
     if "heading_vs_encoder_rms_deg" in auto:

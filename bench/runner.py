@@ -103,6 +103,9 @@ def format_summary(summary: RunSummary, store_path: Path) -> str:
         lines.append(f"  {'method':8} {'model':7} {'|B| rms µT':>11} {'heading° rms':>13} "
                      "identified")
         for method, row in results.items():
+            if "error" in row:
+                lines.append(f"  {method:8} no solution: {row['error']}")
+                continue
             heading = row.get("heading_vs_encoder_rms_deg")
             lines.append(f"  {method:8} {row['model']:7} {row['field_error_rms_uT']:11.3f} "
                          f"{'' if heading is None else f'{heading:13.3f}':>13} "

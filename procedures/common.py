@@ -12,6 +12,7 @@ from bench import survey
 from bench.calibration import calibrate
 from bench.calibration.params import apply
 from bench.engine import RunContext
+from bench.errors import UserInputError
 from bench.procedure import Param
 from bench.samples import SampleSet
 from drivers.turntable import Axis
@@ -89,8 +90,13 @@ def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
     summary: dict[str, Any] = {}
     for i, method in enumerate(methods):
         ctx.progress(f"solving with {method}", i / max(len(methods), 1))
-        result = calibrate(samples, method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
-                           seed=seed, population=population, iterations=iterations)
+        try:
+            result = calibrate(samples, method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
+                               seed=seed, population=population, iterations=iterations)
+        except UserInputError as exc:  # one method failing must not end the comparison
+            summary[method] = {"error": str(exc)}
+            ctx.log(f"{method}: no solution: {exc}", kind="warning")
+            continue
         ctx.store.add_result(ctx.run, result)
         row = {"field_error_rms_uT": result.metrics["field_error_rms_uT"],
                "identifiable": result.observability.identifiable, "model": result.model,
@@ -121,7 +127,6 @@ def parse_methods(text: str) -> tuple[str, ...]:
     methods = tuple(m.strip() for m in text.split(",") if m.strip())
     bad = [m for m in methods if m not in ALL_METHODS]
     if bad or not methods:
-        from bench.errors import UserInputError
         raise UserInputError(f"--set methods={text}: choose from {', '.join(ALL_METHODS)}")
     return methods
 

@@ -94,6 +94,9 @@ class MultiPosition(Procedure):
         ctx.results = compare_methods(ctx, samples, methods, params["seed"],
                                       params["population"], params["iterations"])
         ctx.results["coverage"] = coverage
-        if not ctx.results["auto"]["identifiable"]:
+        auto = ctx.results["auto"]
+        if "error" in auto:
+            raise CoverageError(f"auto found no solution: {auto['error']}")
+        if not auto["identifiable"]:
             raise CoverageError("the data do not identify all 12 parameters; see the "
                                 "observability notes of the auto result")

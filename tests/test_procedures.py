@@ -171,8 +171,11 @@ def test_drilling_sim_spins_at_20_rad_s_and_compares_the_methods(bench, store):
     kinds = [e.data.get("kind") for e in store.events(summary.run, kind="prompt")]
     assert kinds.index("fix_magnet") < kinds.index("remove_magnet")
     assert summary.results["auto"]["model"] == "planar"  # spin about one axis
-    assert not summary.results["lm"]["identifiable"]
-    assert {r.method for r in store.results(summary.run)} == {"lm", "auto", "iso"}
+    # lm on spin data: not identifiable, or no invertible solution at all (then recorded)
+    lm = summary.results["lm"]
+    assert ("error" in lm and "inverted" in lm["error"]) or not lm["identifiable"]
+    stored = {r.method for r in store.results(summary.run)}
+    assert {"auto", "iso"} <= stored and ("lm" in stored) == ("error" not in lm)
     assert table_at_rest(bench)
 
 
