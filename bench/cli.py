@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="start with the configured hardware instead of the simulator")
     console.set_defaults(func=cmd_console)
 
-    demo = sub.add_parser("demo", help="run every method on generated data and compare")
+    demo = sub.add_parser("demo", help="the simulated bench: sweep, multi-position, verification")
     demo.add_argument("--offline", action="store_true",
                       help="only compare the methods on generated data, in memory")
     demo.add_argument("--seed", type=int, default=0, metavar="N", help="with --offline")

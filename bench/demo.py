@@ -20,6 +20,7 @@ from bench.runner import ProgressPrinter, execute_on
 from bench.session import open_bench, sim_operator
 from bench.store import Store
 from procedures import get_procedure
+from procedures.common import auto_result
 from reports.comparison import compare, format_table, noise_floor, uncalibrated_row
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 
@@ -105,9 +106,7 @@ def _headline(name: str, summary) -> str:
 def _lab_result(store: Store, rows):
     for name, summary in rows:
         if name == "multi-position" and summary.status == "finished":
-            for result in store.results(summary.run):
-                if result.method == "auto":
-                    return result
+            return auto_result(store, summary.run)
     return None
 
 

@@ -44,11 +44,10 @@ class RunSummary:
 def _classify(exc: BaseException, stop_requested: bool = False) -> tuple[str, str]:
     """(status, outcome) for an exception that ended a run."""
     name = type(exc).__name__
-    if stop_requested:
-        return "aborted", f"operator abort: stopped by the operator ({name}: {exc})" \
-            if not isinstance(exc, OperatorAbort) else f"operator abort: {exc}"
     if isinstance(exc, OperatorAbort):
         return "aborted", f"operator abort: {exc}"
+    if stop_requested:  # the table stop behind an abort ends a wait with some error
+        return "aborted", f"operator abort: stopped by the operator ({name}: {exc})"
     if isinstance(exc, KeyboardInterrupt):
         return "aborted", "interrupted by Ctrl-C"
     if name == "EStopActive":

@@ -112,6 +112,11 @@ def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
     return summary
 
 
+def auto_result(store: Any, run: Any) -> Any:
+    """A run's stored ``auto`` result (the lab's calibration), or None."""
+    return next((r for r in store.results(run) if r.method == "auto"), None)
+
+
 def paired_samples(ctx: RunContext, segment: str) -> SampleSet:
     """A segment's samples that have their table angles (a sample the encoder polls did
     not bracket, e.g. while the table link hiccuped, is stored without them)."""

@@ -17,7 +17,7 @@ from bench.engine import RunContext
 from bench.errors import UserInputError
 from bench.procedure import Param, Procedure
 from drivers.turntable import Axis
-from procedures.common import prepare_table, set_tilt
+from procedures.common import auto_result, prepare_table, set_tilt
 
 
 class Verification(Procedure):
@@ -99,7 +99,7 @@ class Verification(Procedure):
         if run is None:
             raise UserInputError("no finished multi-position run to verify; run "
                                  "multi-position first or give --set calibration=RUN")
-        for result in store.results(run):
-            if result.method == "auto":
-                return run.uid, np.asarray(result.K), np.asarray(result.b)
+        result = auto_result(store, run)
+        if result is not None:
+            return run.uid, np.asarray(result.K), np.asarray(result.b)
         raise UserInputError(f"run {run.uid} has no auto result to verify")

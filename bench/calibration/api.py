@@ -21,7 +21,7 @@ from bench.calibration.metrics import disturbed_stretches, field_metrics
 from bench.calibration.objective import PaperObjective
 from bench.calibration.observability import Observability, assess, rotation_axis
 from bench.calibration.optimizers import OPTIMIZERS
-from bench.calibration.params import pack, paper_bounds, unpack
+from bench.calibration.params import paper_bounds, unpack
 from bench.calibration.reduced import fit_planar, plane_basis
 from bench.calibration.residuals import FieldResiduals
 from bench.errors import UserInputError
@@ -204,4 +204,4 @@ def _note_disturbed(samples: SampleSet, flagged: NDArray[np.bool_], notes: list[
                  f"stretch(es) left out of the fit ({where}{more})")
 
 
-__all__ = ["METHODS", "CalibrationResult", "calibrate", "pack"]
+__all__ = ["METHODS", "CalibrationResult", "calibrate"]
