@@ -56,6 +56,7 @@ from bench.store_schema import (
     RunRef,
     StoredCertificate,
     StoredResult,
+    TrendRow,
     check_identity,
     migrate,
 )
@@ -655,7 +656,6 @@ class Store:
                            _load(r["detail"])) for r in rows]
 
 
-
     # --- certificates ----------------------------------------------------------------------
     def next_certificate_number(self, prefix: str, year: int) -> str:
         """The number the next certificate of ``prefix`` in ``year`` would get."""
@@ -689,9 +689,14 @@ class Store:
             raise
         return self.certificate(number)
 
+    def _has_table(self, name: str) -> bool:
+        """False for a table a read-only older store does not have yet."""
+        return bool(self._rows("SELECT 1 FROM sqlite_master WHERE type = 'table' AND "
+                               "name = ?", (name,)))
+
     def _has_certificates(self) -> bool:
         """False for a read-only v2 store (no certificates table, none issued)."""
-        return bool(self._rows("SELECT 1 FROM sqlite_master WHERE name = 'certificates'"))
+        return self._has_table("certificates")
 
     def certificate(self, number: str) -> StoredCertificate:
         rows = self._query("SELECT * FROM certificates WHERE number = ?", (number,)) \
@@ -730,9 +735,33 @@ class Store:
                                  r["issued_by"], _load(r["document"]), files)
 
 
+# --- the nightly campaign's trends ----------------------------------------------------------
+    def add_trends(self, rows: Iterable[TrendRow]) -> int:
+        """Append one night's figures in one transaction; returns how many were stored."""
+        batch = [(r.night, r.campaign, r.case_id, r.metric, _float_or_none(r.value), r.unit,
+                  r.better, r.software_version, r.git_sha, _now()) for r in rows]
+        if any(b[6] not in ("lower", "higher") for b in batch):
+            raise ValueError("a trend row's `better` must be 'lower' or 'higher'")
+        with self._tx() as conn:
+            conn.executemany(
+                "INSERT INTO trends (night, campaign, case_id, metric, value, unit, better, "
+                "software_version, git_sha, t) VALUES (?,?,?,?,?,?,?,?,?,?)", batch)
+            self._audit(conn, "trends.add", None, {"rows": len(batch),
+                                                   "campaigns": sorted({b[1] for b in batch})})
+        return len(batch)
+
+    def trends(self, case_id: str | None = None, metric: str | None = None) -> list[TrendRow]:
+        """Stored trend rows (optionally one case's, one metric's), oldest night first."""
+        if not self._has_table("trends"):
+            return []
+        rows = self._query("SELECT * FROM trends WHERE (?1 IS NULL OR case_id = ?1) AND "
+                           "(?2 IS NULL OR metric = ?2) ORDER BY night, id", (case_id, metric))
+        return [TrendRow(r["night"], r["campaign"], r["case_id"], r["metric"], r["value"],
+                         r["unit"], r["better"], r["software_version"], r["git_sha"], r["id"])
+                for r in rows]
+
+
 @dataclass
-
-
 class WriterStats:
     rows_committed: int = 0
     commits: int = 0

@@ -174,7 +174,56 @@ V3 = Migration(3, "calibration certificates: the number, the as-left run, the co
     *(s for t in ("certificates", "certificate_files") for s in _append_only(t)),
 ))
 
-MIGRATIONS: tuple[Migration, ...] = (V1, V2, V3)
+V4 = Migration(4, "tamper evidence: the runs' digest chains and seals; approvals, amendments "
+               "and withdrawals of certificates; the nightly campaign's trend table", (
+    """CREATE TABLE chain (
+        id INTEGER PRIMARY KEY,                -- commit order
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        n INTEGER NOT NULL,                    -- the run's record number, from 1
+        covers TEXT NOT NULL,                  -- JSON {table: [first id, last id]}
+        content_sha256 TEXT NOT NULL,          -- of the covered rows (bench.chain)
+        digest TEXT NOT NULL,                  -- sha256(previous digest, n, content)
+        UNIQUE (run_id, n)
+    )""",
+    """CREATE TABLE seals (
+        id INTEGER PRIMARY KEY,
+        run_id INTEGER NOT NULL UNIQUE REFERENCES runs(id),
+        n INTEGER NOT NULL,                    -- the record the seal covers up to (the last)
+        head TEXT NOT NULL,                    -- that record's digest
+        signer TEXT NOT NULL,                  -- the bench certificate's CN
+        certificate TEXT NOT NULL,             -- its PEM, to verify without the keys folder
+        signature BLOB NOT NULL,               -- ECDSA P-256 SHA-256 over bench.chain.seal_message
+        sealed_at TEXT NOT NULL
+    )""",
+    "ALTER TABLE certificates ADD COLUMN replaces TEXT",  # the number an amendment replaces
+    """CREATE TABLE certificate_actions (
+        id INTEGER PRIMARY KEY,
+        certificate_id INTEGER NOT NULL REFERENCES certificates(id),
+        action TEXT NOT NULL CHECK (action IN ('approve', 'amend', 'withdraw')),
+        t TEXT NOT NULL,
+        actor TEXT NOT NULL,
+        reason TEXT,
+        data TEXT                              -- JSON or NULL
+    )""",
+    "CREATE INDEX certificate_actions_cert ON certificate_actions(certificate_id)",
+    """CREATE TABLE trends (
+        id INTEGER PRIMARY KEY,
+        night TEXT NOT NULL,                   -- the campaign's start, UTC ISO 8601
+        campaign TEXT NOT NULL,                -- the campaign's id
+        case_id TEXT NOT NULL,                 -- scenario/procedure/method/seed
+        metric TEXT NOT NULL,
+        value REAL,                            -- NULL: not a number (nan)
+        unit TEXT,
+        better TEXT NOT NULL CHECK (better IN ('lower', 'higher')),
+        software_version TEXT NOT NULL,
+        git_sha TEXT,
+        t TEXT NOT NULL
+    )""",
+    "CREATE INDEX trends_case_metric ON trends(case_id, metric, night)",
+    *(s for t in ("chain", "seals", "certificate_actions", "trends") for s in _append_only(t)),
+))
+
+MIGRATIONS: tuple[Migration, ...] = (V1, V2, V3, V4)
 SCHEMA_VERSION = MIGRATIONS[-1].version
 
 
@@ -297,6 +346,22 @@ class StoredCertificate:
     issued_by: str
     document: dict[str, Any]
     files: dict[str, str]  # name → sha256 of its bytes
+
+
+@dataclass(frozen=True)
+class TrendRow:
+    """One figure of one nightly case (``Store.add_trends`` / ``Store.trends``)."""
+
+    night: str
+    campaign: str
+    case_id: str
+    metric: str
+    value: float | None
+    unit: str | None
+    better: str  # lower or higher: the direction that is an improvement
+    software_version: str
+    git_sha: str | None = None
+    id: int | None = None  # set when read back
 
 
 @dataclass(frozen=True)
