@@ -70,6 +70,9 @@ _ITERATIONS = _number(1, 100_000, integer=True)
 _POPULATION = _number(4, 500, integer=True)
 _PORT = _number(0, 65535, integer=True)
 _FINITE = _number()  # the place and the field: resolve_reference words their ranges
+_SEEDS = _number(1, 1000, integer=True)
+_WORKERS = _number(1, 256, integer=True)
+_TIMEOUT = _number(0.0, 86_400.0, open_low=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -207,6 +210,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--speed", type=_SPEED, default=50.0, metavar="X",
                       help="simulated seconds per wall second")
     demo.set_defaults(func=cmd_demo)
+    nightly = sub.add_parser("nightly", help="the nightly simulated bench campaign")
+    nightly.add_argument("--out", type=Path, metavar="DIR",
+                         help="where junit.xml, nightly.json, report.html and kept cases go")
+    nightly.add_argument("--seeds", type=_SEEDS, default=3, metavar="N",
+                         help="seeds per scenario (default 3)")
+    nightly.add_argument("--workers", type=_WORKERS, default=None, metavar="N",
+                         help="local worker processes (default: the number of cores)")
+    nightly.add_argument("--scheduler", metavar="ADDRESS",
+                         help="a Dask scheduler, tls://HOST:PORT (runs our code: trusted "
+                              "networks only)")
+    nightly.add_argument("--history", type=Path, metavar="FILE",
+                         help="the trend store (default: the configured store)")
+    nightly.add_argument("--only", metavar="SCENARIO", help="one scenario, by file name")
+    nightly.add_argument("--resume", type=Path, metavar="DIR",
+                         help="continue a night that was killed, in its DIR")
+    nightly.add_argument("--scenarios", type=Path, metavar="DIR",
+                         help="another folder of nightly scenario files")
+    nightly.add_argument("--timeout", type=_TIMEOUT, default=600.0, metavar="S",
+                         help="per-case timeout, seconds (default 600)")
+    nightly.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
+    nightly.set_defaults(func=cmd_nightly)
     add_key_parsers(sub)
     return parser
 
@@ -365,6 +389,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     else:
         print(run_demo(speed=args.speed))
     return 0
+
+
+def cmd_nightly(args: argparse.Namespace) -> int:
+    from bench.app.nightly import run_nightly
+
+    return run_nightly(args)
 
 
 def _raise_terminated(signum: int, frame: Any) -> None:

@@ -1,0 +1,177 @@
+"""Nightly scenario files: a simulated-bench scenario plus a ``[nightly]`` table that says
+which procedure runs, what outcome is expected and which checks (with limits) apply.
+
+    [nightly]
+    procedure = "multi-position"
+    summary = "clean MEMS sensor"
+    parameters = { methods = ["lm", "auto"] }       # the procedure's --set values
+    expect = { status = "finished", verdict = "none" }
+    link = { byte_drop_probability = 0.001 }        # sensor line faults the scenario lacks
+    [[nightly.inject]]                              # CRC-valid frames the sub did not sample
+    after_samples = 300                             # … once this many samples were recorded
+    frames = 5
+    seq_offset = 7
+    [[nightly.checks]]
+    metric = "auto.azimuth_vs_floor"                # a figure of the case (nightly_case)
+    max = 1.5                                       # or min; a number or "tolerance.<key>"
+
+The rest of the file is an ordinary scenario (``sim_drivers/scenario.py``); its ``seed`` is
+the base seed, seed N of the campaign adds N to it.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bench.errors import UserInputError
+from procedures import get_procedure
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "sim_drivers" / "scenarios" / "nightly"
+STATUSES = ("finished", "failed", "aborted")
+VERDICTS = ("pass", "fail", "none")
+_NIGHTLY = {"procedure", "summary", "parameters", "expect", "link", "inject", "checks"}
+_CHECK = {"metric", "max", "min", "name"}
+_INJECT = {"after_samples", "frames", "seq_offset", "t_offset_us", "m_uT"}
+_LINK = {"byte_drop_probability"}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One check of a case: ``metric`` against ``limit`` (``op`` is <= or >=)."""
+
+    name: str
+    metric: str
+    op: str
+    limit: float | str  # a number, or "tolerance.<key>" of the bench configuration
+
+
+@dataclass(frozen=True)
+class Injection:
+    after_samples: int
+    frames: int = 1
+    seq_offset: int = 0
+    t_offset_us: int = 0
+    m_uT: tuple[float, float, float] = (20.0, -2.0, 45.0)
+
+
+@dataclass(frozen=True)
+class NightlyScenario:
+    name: str  # the file's stem
+    path: Path
+    summary: str
+    procedure: str
+    parameters: dict[str, Any]
+    expect_status: str
+    expect_verdict: str | None
+    scenario: dict[str, Any]  # the simulated bench's part, for scenario_from_dict
+    checks: tuple[Check, ...] = ()
+    injections: tuple[Injection, ...] = ()
+    byte_drop_probability: float = 0.0
+    base_seed: int = field(default=0)
+
+    def overrides(self, seed: int) -> list[str]:
+        """The procedure's ``key=value`` strings for campaign seed ``seed``."""
+        params = dict(self.parameters)
+        fields = get_procedure(self.procedure).Parameters.model_fields
+        if "seed" in fields and "seed" not in params:
+            params["seed"] = seed
+        return [f"{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
+                for k, v in params.items()]
+
+
+def load_dir(directory: Path, only: str | None = None) -> list[NightlyScenario]:
+    """Every ``*.toml`` of ``directory`` (sorted by name), or the one named ``only``."""
+    if not directory.is_dir():
+        raise UserInputError(f"{directory}: no such scenario directory")
+    files = sorted(directory.glob("*.toml"))
+    if only is not None:
+        files = [f for f in files if f.stem == only]
+        if not files:
+            names = ", ".join(f.stem for f in sorted(directory.glob("*.toml")))
+            raise UserInputError(f"--only {only}: no such nightly scenario; choose one of "
+                                 f"{names}")
+    if not files:
+        raise UserInputError(f"{directory}: no nightly scenario files (*.toml)")
+    return [load(f) for f in files]
+
+
+def load(path: Path) -> NightlyScenario:
+    """One nightly scenario file; a mistake raises one UserInputError naming the key."""
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserInputError(f"{path}: no such scenario file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UserInputError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return _parse(path, doc)
+    except KeyError as exc:
+        raise UserInputError(f"{path}: [nightly] missing key {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise UserInputError(f"{path}: {exc}") from None
+
+
+def _parse(path: Path, doc: dict[str, Any]) -> NightlyScenario:
+    from sim_drivers.scenario import scenario_from_dict
+
+    nightly = doc.pop("nightly", None)
+    if not isinstance(nightly, dict):
+        raise ValueError("a nightly scenario needs a [nightly] table")
+    _keys(nightly, _NIGHTLY, "[nightly]")
+    scenario_from_dict(dict(doc))  # the simulated part must be valid on its own
+    procedure = get_procedure(str(nightly["procedure"]))
+    params = dict(nightly.get("parameters", {}))
+    procedure.resolve(NightlyScenario(path.stem, path, "", procedure.name, params, "finished",
+                                      None, doc).overrides(0))
+    expect = dict(nightly.get("expect", {}))
+    _keys(expect, {"status", "verdict"}, "[nightly] expect")
+    status = str(expect.get("status", "finished"))
+    verdict = expect.get("verdict")
+    if status not in STATUSES:
+        raise ValueError(f"[nightly] expect.status must be one of {', '.join(STATUSES)}")
+    if verdict is not None and verdict not in VERDICTS:
+        raise ValueError(f"[nightly] expect.verdict must be one of {', '.join(VERDICTS)}")
+    link = dict(nightly.get("link", {}))
+    _keys(link, _LINK, "[nightly] link")
+    p_drop = float(link.get("byte_drop_probability", 0.0))
+    if not 0.0 <= p_drop <= 1.0:
+        raise ValueError("[nightly] link.byte_drop_probability must lie in [0, 1]")
+    checks = tuple(_check(item, i) for i, item in enumerate(nightly.get("checks", [])))
+    injections = []
+    for i, item in enumerate(nightly.get("inject", [])):
+        _keys(item, _INJECT, f"[[nightly.inject]] #{i}")
+        injections.append(Injection(int(item["after_samples"]), int(item.get("frames", 1)),
+                                    int(item.get("seq_offset", 0)),
+                                    int(item.get("t_offset_us", 0)),
+                                    tuple(item.get("m_uT", Injection.m_uT))))
+    return NightlyScenario(path.stem, path, str(nightly.get("summary", path.stem)),
+                           procedure.name, params, status, verdict, doc, checks,
+                           tuple(injections), p_drop, int(doc.get("seed", 0)))
+
+
+def _check(item: dict[str, Any], i: int) -> Check:
+    _keys(item, _CHECK, f"[[nightly.checks]] #{i}")
+    if ("max" in item) == ("min" in item):
+        raise ValueError(f"[[nightly.checks]] #{i}: give exactly one of max or min")
+    op, limit = ("<=", item["max"]) if "max" in item else (">=", item["min"])
+    if isinstance(limit, str):
+        if not limit.startswith("tolerance."):
+            raise ValueError(f"[[nightly.checks]] #{i}: a limit is a number or "
+                             "'tolerance.<key>'")
+    elif isinstance(limit, bool) or not isinstance(limit, int | float) or \
+            not math.isfinite(limit):
+        raise ValueError(f"[[nightly.checks]] #{i}: the limit must be a finite number")
+    metric = str(item["metric"])
+    name = str(item.get("name", f"{metric} {op} {limit}"))
+    return Check(name, metric, op, limit if isinstance(limit, str) else float(limit))
+
+
+def _keys(section: dict[str, Any], allowed: set[str], where: str) -> None:
+    unknown = sorted(set(section) - allowed)
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r}; allowed: "
+                         f"{', '.join(sorted(allowed))}")
