@@ -31,6 +31,7 @@ import numpy as np
 from bench import __version__
 from bench import records as rec
 from bench.acquisition import Acquisition
+from bench.chain import Sealer
 from bench.clock import Clock
 from bench.config import BenchConfig
 from bench.errors import StoreWriteError, Terminated, UserInputError
@@ -325,7 +326,8 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
                   devices: Devices, operator: Operator, config: BenchConfig,
                   reference: ReferenceField, operator_name: str | None = None,
                   subscribers: Sequence[rec.Subscriber] = (),
-                  stop: threading.Event | None = None) -> RunSummary:
+                  stop: threading.Event | None = None,
+                  sealer: Sealer | None = None) -> RunSummary:
     """Run ``procedure`` and record it; never returns with the table moving.
 
     ``stop``, when set from another thread (a console's abort), ends the run as aborted at
@@ -334,13 +336,14 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     and so does a store whose disk has less than its margin free.  A store that stops
     taking the records (disk full) ends the run: the table is stopped, the run recorded
     failed as far as the store still can, and ``StoreWriteError`` raised (one line).
+    ``sealer`` (the bench key) seals the run's records when it ends (``bench.chain``).
     """
     store.check_free_space()
     identities = describe(devices)
     procedure.preflight(RunLookup(store, identities["sensor"]["serial"]), dict(params))
     operator_name = operator_name or getpass.getuser()
     station = config.station.name
-    store_sub = StoreSubscriber(store)
+    store_sub = StoreSubscriber(store, sealer)
     # the reference as resolved for this run (the model's value on its date), not only
     # how it is configured: a certificate states the field the run was compared with
     snapshot = {**config.snapshot(), REFERENCE_USED: dataclasses.asdict(reference)}

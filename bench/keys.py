@@ -63,6 +63,23 @@ class InitResult:
 
 
 @dataclass(frozen=True)
+class KeySigner:
+    """A private key loaded (its passphrase given) with its certificate: seals runs
+    (``bench.chain.Sealer``) and signs PDFs."""
+
+    name: str  # the certificate's CN
+    certificate: x509.Certificate
+    key: ec.EllipticCurvePrivateKey
+
+    @property
+    def certificate_pem(self) -> str:
+        return _cert_pem(self.certificate).decode()
+
+    def sign(self, message: bytes) -> bytes:
+        return self.key.sign(message, ec.ECDSA(hashes.SHA256()))
+
+
+@dataclass(frozen=True)
 class Approver:
     name: str
     role: str
@@ -121,6 +138,13 @@ def _load_cert(path: Path, what: str) -> x509.Certificate:
         raise UserInputError(f"{what}: no certificate at {path}") from None
     except ValueError:
         raise UserInputError(f"{what}: {path} is not a PEM certificate") from None
+
+
+def _revocation_reason(entry: x509.RevokedCertificate) -> x509.ReasonFlags | None:
+    try:
+        return entry.extensions.get_extension_for_class(x509.CRLReason).value.reason
+    except x509.ExtensionNotFound:
+        return None
 
 
 def _attr(name: x509.Name, oid: x509.ObjectIdentifier) -> str:
@@ -334,6 +358,42 @@ class KeyStore:
         if crl is not None and crl.get_revoked_certificate_by_serial_number(
                 cert.serial_number) is not None:
             raise UserInputError(f"certificate {cert.serial_number:x} is revoked")
+
+    def trust_at(self, cert: x509.Certificate, at: str | dt.datetime) -> str | None:
+        """None when the lab CA issued ``cert``, it was valid at ``at`` and not revoked by
+        then (nor ever for a compromised key); else what is wrong, in a few words."""
+        when = dt.datetime.fromisoformat(at) if isinstance(at, str) else at
+        when = when if when.tzinfo else when.replace(tzinfo=dt.UTC)
+        try:
+            cert.verify_directly_issued_by(self.ca_certificate())
+        except (ValueError, TypeError, InvalidSignature):
+            return f"not issued by the lab CA in {self.ca_cert}"
+        if not cert.not_valid_before_utc <= when <= cert.not_valid_after_utc:
+            return (f"not valid at {when.isoformat()} (valid {cert.not_valid_before_utc:%Y-%m-%d}"
+                    f" to {cert.not_valid_after_utc:%Y-%m-%d})")
+        crl = self.crl()
+        entry = None if crl is None else \
+            crl.get_revoked_certificate_by_serial_number(cert.serial_number)
+        if entry is not None:
+            reason = _revocation_reason(entry)
+            if entry.revocation_date_utc <= when or reason == x509.ReasonFlags.key_compromise:
+                return (f"revoked on {entry.revocation_date_utc:%Y-%m-%d %H:%M} UTC"
+                        + (f" ({reason.name})" if reason else ""))
+        return None
+
+    def bench_signer(self, passphrase: str) -> KeySigner:
+        """The bench key, to seal runs with; a wrong passphrase is a UserInputError."""
+        cert = _load_cert(self.bench_cert, "the bench key")
+        key = load_private_key(self.bench_key, passphrase, "the bench key")
+        return KeySigner(_attr(cert.subject, NameOID.COMMON_NAME), cert, key)
+
+    def approver_signer(self, name: str, passphrase: str) -> KeySigner:
+        """A current (registered, not revoked) approver's key; refused otherwise."""
+        path = self._current_cert_path(name)
+        cert = _load_cert(path, f"approver {name!r}")
+        key = load_private_key(path.with_name(path.name.replace(".cert.pem", ".key.pem")),
+                               passphrase, f"approver {name!r}'s key")
+        return KeySigner(_attr(cert.subject, NameOID.COMMON_NAME), cert, key)
 
     # -- internals -----------------------------------------------------------------------
 

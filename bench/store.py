@@ -43,6 +43,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bench import __version__
+from bench.chain import (
+    COVERED_COLUMNS,
+    GENESIS,
+    WHOLLY_CHAINED,
+    ChainRecord,
+    Seal,
+    Sealer,
+    content_digest,
+    record_digest,
+    seal_message,
+)
 from bench.errors import UserInputError
 from bench.ports import Sample
 from bench.samples import SampleSet, save_csv
@@ -327,9 +338,87 @@ class Store:
             return cur.fetchall()
 
     def _audit(self, conn: sqlite3.Connection, action: str, run_id: int | None,
-               detail: Any = None, actor: str | None = None) -> None:
-        conn.execute("INSERT INTO audit (t, actor, action, run_id, detail) VALUES (?,?,?,?,?)",
-                     (_now(), actor or self.actor, action, run_id, _json_or_null(detail)))
+               detail: Any = None, actor: str | None = None) -> int:
+        cur = conn.execute("INSERT INTO audit (t, actor, action, run_id, detail) VALUES "
+                           "(?,?,?,?,?)", (_now(), actor or self.actor, action, run_id,
+                                           _json_or_null(detail)))
+        return int(cur.lastrowid)
+
+    # --- the run's digest chain (bench.chain) --------------------------------------------
+    def _link(self, conn: sqlite3.Connection, run_id: int,
+              covers: dict[str, tuple[int, int]]) -> tuple[int, str]:
+        """Add the run's next chain record over the rows just written (same transaction);
+        returns its number and digest."""
+        content = content_digest(self._covered_rows(conn, run_id, covers))
+        last = conn.execute("SELECT n, digest FROM chain WHERE run_id = ? ORDER BY n DESC "
+                            "LIMIT 1", (run_id,)).fetchone()
+        n, previous = (1, GENESIS) if last is None else (last[0] + 1, last[1])
+        digest = record_digest(previous, n, content)
+        conn.execute("INSERT INTO chain (run_id, n, covers, content_sha256, digest) VALUES "
+                     "(?,?,?,?,?)", (run_id, n, json.dumps({k: list(v) for k, v in
+                                                           covers.items()}), content, digest))
+        return n, digest
+
+    @staticmethod
+    def _covered_rows(conn: sqlite3.Connection, run_id: int,
+                      covers: dict[str, Any]) -> Iterator[tuple[str, tuple[Any, ...]]]:
+        for name, (first, last) in covers.items():
+            table, columns = COVERED_COLUMNS[name]
+            owner = "id" if table == "runs" else "run_id"
+            cur = conn.execute(f"SELECT {columns} FROM {table} WHERE {owner} = ? AND id "
+                               "BETWEEN ? AND ? ORDER BY id", (run_id, first, last))
+            cur.row_factory = None
+            for row in cur:
+                yield name, tuple(_hex_blob(v) for v in row)
+
+    def chain_records(self, run: RunKey) -> list[ChainRecord]:
+        """The run's chain as stored, in order (empty before schema v4)."""
+        if not self._has_table("chain"):
+            return []
+        rows = self._query("SELECT n, covers, content_sha256, digest FROM chain WHERE "
+                           "run_id = ? ORDER BY n", (self._ref(run).id,))
+        return [ChainRecord(r["n"], json.loads(r["covers"]), r["content_sha256"],
+                            r["digest"]) for r in rows]
+
+    def chained_content(self, run: RunKey, covers: dict[str, Any]) -> str:
+        """The digest of the rows a record covers, recomputed from the file as it is now."""
+        ref = self._ref(run)
+        with self._lock:
+            return content_digest(list(self._covered_rows(self._conn, ref.id, covers)))
+
+    def unchained_rows(self, run: RunKey, records: Sequence[ChainRecord]) -> dict[str, int]:
+        """Rows of the run that no record covers, counted per table (none when intact)."""
+        ref, stray = self._ref(run), {}
+        for table in WHOLLY_CHAINED:
+            ranges = [r.covers[table] for r in records if table in r.covers]
+            inside = " OR ".join("id BETWEEN ? AND ?" for _ in ranges) or "0"
+            [(n,)] = self._rows(f"SELECT count(*) FROM {table} WHERE run_id = ? AND NOT "
+                                f"({inside})", [ref.id, *(v for r in ranges for v in r)])
+            if n:
+                stray[table] = int(n)
+        return stray
+
+    def seal(self, run: RunKey) -> Seal | None:
+        """The bench's seal of the run, or None (running, interrupted, or no bench key)."""
+        if not self._has_table("seals"):
+            return None
+        found = self.get_run(run)
+        rows = self._query("SELECT * FROM seals WHERE run_id = ?", (found.id,))
+        if not rows:
+            return None
+        r = rows[0]
+        return Seal(found.uid, r["n"], r["head"], r["signer"], r["certificate"],
+                    bytes(r["signature"]), r["sealed_at"])
+
+    def predates_chains(self, run: RunKey) -> bool:
+        """True for a run that started before this store could chain records (schema v4)."""
+        ref = self._ref(run)
+        [(since,)] = self._rows("SELECT min(id) FROM audit WHERE action IN ('store.create', "
+                                "'store.migrate') AND json_extract(detail, '$.to_version') "
+                                ">= 4")
+        [(started,)] = self._rows("SELECT min(id) FROM audit WHERE action = 'run.start' AND "
+                                  "run_id = ?", (ref.id,))
+        return since is None or (started is not None and started < since)
 
     # --- runs --------------------------------------------------------------------------
     def create_run(self, procedure: str, version: str, parameters: dict[str, Any],
@@ -352,14 +441,16 @@ class Store:
                 " started_at, station) VALUES (?,?,?,?,?,?,?,?,?,?,?,'running',?,?)",
                 (uid, *record, started, station))
             run_id = int(cur.lastrowid)
-            self._audit(conn, "run.start", run_id, {"uid": uid, "procedure": procedure,
-                                                    "version": str(version)}, actor=operator)
+            audit = self._audit(conn, "run.start", run_id, {
+                "uid": uid, "procedure": procedure, "version": str(version)}, actor=operator)
+            self._link(conn, run_id, {"runs": (run_id, run_id), "audit": (audit, audit)})
         return RunRef(run_id, uid)
 
     def finish_run(self, run: RunKey, status: str, outcome: str,
-                   verdict: str = "none") -> None:
+                   verdict: str = "none", sealer: Sealer | None = None) -> None:
         """Record how a run ended and its verdict (pass, fail, none); a run ends once (a
-        second call raises UserInputError)."""
+        second call raises UserInputError).  With ``sealer`` (the bench key) the chain's
+        head is signed in the same transaction: the run is sealed."""
         if status not in END_STATUSES:
             raise ValueError(f"status must be one of {END_STATUSES}, not {status!r}")
         if verdict not in VERDICTS:
@@ -378,8 +469,17 @@ class Store:
                                 "WHERE id=? AND status='running'",
                                 (status, outcome, verdict, _now(), ref.id))
             if done.rowcount == 1:
-                self._audit(conn, "run.end", ref.id, {"status": status, "outcome": outcome,
-                                                      "verdict": verdict})
+                audit = self._audit(conn, "run.end", ref.id, {
+                    "status": status, "outcome": outcome, "verdict": verdict,
+                    "sealed_by": None if sealer is None else sealer.name})
+                n, head = self._link(conn, ref.id, {"runs.end": (ref.id, ref.id),
+                                                    "audit": (audit, audit)})
+                if sealer is not None:
+                    conn.execute(
+                        "INSERT INTO seals (run_id, n, head, signer, certificate, signature, "
+                        "sealed_at) VALUES (?,?,?,?,?,?,?)",
+                        (ref.id, n, head, sealer.name, sealer.certificate_pem,
+                         sealer.sign(seal_message(ref.uid, n, head)), _now()))
         if lost is not None:
             raise lost
         if done.rowcount == 1:
@@ -479,12 +579,16 @@ class Store:
         self._writers.add(writer)
         return writer
 
-    def _insert_samples(self, rows: list[tuple[Any, ...]]) -> None:
+    def _insert_samples(self, run: RunRef, rows: list[tuple[Any, ...]]) -> None:
+        """One run's rows in one transaction with their chain record (holding the write
+        lock, their ids are consecutive after the file's largest)."""
         with self._tx() as conn:
+            [(top,)] = conn.execute("SELECT coalesce(max(id), 0) FROM samples").fetchall()
             conn.executemany(
                 "INSERT INTO samples (run_id, seq, t_host_s, t_device_s, gx, gy, gz, mx, my,"
                 " mz, temp_c, outer_deg, inner_deg, pair_bound_s, segment, flags) VALUES "
                 "(?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
+            self._link(conn, run.id, {"samples": (top + 1, top + len(rows))})
 
     def _sample_query(self, columns: str, run: RunKey,
                       segments: str | Sequence[str] | None) -> list[tuple[Any, ...]]:
@@ -573,7 +677,9 @@ class Store:
             cur = conn.execute("INSERT INTO events (run_id, t, kind, level, message, data) "
                                "VALUES (?,?,?,?,?,?)", (ref.id, _now(), kind, level, message,
                                                         _json_or_null(data)))
-        return int(cur.lastrowid)
+            event_id = int(cur.lastrowid)
+            self._link(conn, ref.id, {"events": (event_id, event_id)})
+        return event_id
 
     def add_log(self, run: RunKey, level: str, message: str, data: Any = None) -> int:
         return self.add_event(run, "log", message, data, level=level.lower())
@@ -608,9 +714,11 @@ class Store:
                  int(result.evaluations), None if result.seed is None else int(result.seed),
                  _now(), _json(details)))
             result_id = int(cur.lastrowid)
-            self._audit(conn, "result.add", ref.id, {"result_id": result_id,
-                                                     "method": result.method,
-                                                     "model": result.model})
+            audit = self._audit(conn, "result.add", ref.id, {"result_id": result_id,
+                                                             "method": result.method,
+                                                             "model": result.model})
+            self._link(conn, ref.id, {"results": (result_id, result_id),
+                                      "audit": (audit, audit)})
         return result_id
 
     def results(self, run: RunKey) -> list[StoredResult]:
@@ -639,7 +747,9 @@ class Store:
                 "station, t) VALUES (?,?,?,?,?,?,?,?,?)",
                 (ref.id, name, float(value), unit, _float_or_none(low), _float_or_none(high),
                  verdict, station, _now()))
-        return int(cur.lastrowid)
+            measurement_id = int(cur.lastrowid)
+            self._link(conn, ref.id, {"measurements": (measurement_id, measurement_id)})
+        return measurement_id
 
     def measurements(self, run: RunKey) -> list[Measurement]:
         rows = self._query("SELECT * FROM measurements WHERE run_id = ? ORDER BY id",
@@ -880,7 +990,7 @@ class SampleWriter:
                 self._cond.release()  # add() goes on while the rows are written
                 try:
                     start = time.perf_counter()
-                    self.store._insert_samples(rows)
+                    self.store._insert_samples(self.run, rows)
                     elapsed, error = time.perf_counter() - start, None
                 except Exception as exc:  # keep the rows, retry after max_delay_s
                     elapsed, error = 0.0, exc
@@ -978,6 +1088,16 @@ def _json_or_null(value: Any) -> str | None:
 
 def _load(text: str | None) -> Any:
     return None if text is None else json.loads(text)
+
+
+def _hex_blob(value: Any) -> Any:
+    """A row's values as JSON holds them: BLOBs as hex and infinities as text (no record
+    of a run has either today, but an edited cell may)."""
+    if isinstance(value, bytes):
+        return value.hex()
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    return value
 
 
 def _float_or_none(value: float | None) -> float | None:

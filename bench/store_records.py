@@ -19,6 +19,7 @@ import sqlite3
 from typing import Any
 
 from bench import records as rec
+from bench.chain import Sealer
 from bench.errors import StoreWriteError, UserInputError
 from bench.store import FREE_SPACE_MARGIN_BYTES, RunRef, SampleWriter, Store, StoreError
 
@@ -50,8 +51,9 @@ def _root(exc: BaseException) -> BaseException:
 class StoreSubscriber:
     """Writes one run's records into ``store`` (a critical subscriber: errors propagate)."""
 
-    def __init__(self, store: Store) -> None:
+    def __init__(self, store: Store, sealer: Sealer | None = None) -> None:
         self.store = store
+        self.sealer = sealer  # the bench key: seals the run when it ends
         self.run: RunRef | None = None
         self._writer: SampleWriter | None = None
         self.failure: BaseException | None = None  # the first write that failed
@@ -164,7 +166,7 @@ class StoreSubscriber:
         if not record.stop_confirmed:
             outcome += " (stop not confirmed: the device watchdog stops the table)"
         try:
-            self.store.finish_run(self.run, status, outcome, verdict)
+            self.store.finish_run(self.run, status, outcome, verdict, self.sealer)
             self.end_recorded = True
         except StoreError:  # the end is recorded; the last samples were not
             self.end_recorded = True

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.chain import ChainStatus
 from bench.decision import overall
 from bench.store import Run, Store, StoredCertificate, StoredResult
 
@@ -28,10 +29,12 @@ def state_text(store: Store, run: Run) -> str:
     return run.state + ("?" if store.read_only and run.status == "running" else "")
 
 
-def format_run(store: Store, key: str) -> str:
+def format_run(store: Store, key: str, integrity: ChainStatus | None = None) -> str:
+    """The run as ``magbench show`` prints it; ``integrity``: its chain and seal, checked."""
     run = store.get_run(key)
     lines = [f"run {run.uid} (id {run.id}): {run.procedure} v{run.procedure_version}",
              f"  status {state_text(store, run)} — {run.outcome or ''}",
+             *([f"  records {integrity.describe()}"] if integrity else []),
              f"  station {run.station or '-'}",
              f"  started {run.started_at}, ended {run.ended_at or '-'}; operator "
              f"{run.operator}; magbench {run.software_version}",
@@ -83,8 +86,10 @@ def runs_document(store: Store, limit: int) -> dict[str, Any]:
             "runs": [run_json(store, r) for r in store.list_runs(limit)]}
 
 
-def show_document(store: Store, key: str) -> dict[str, Any]:
-    """``magbench show --json``: the run, its results by method, measurements, events."""
+def show_document(store: Store, key: str, integrity: ChainStatus | None = None
+                  ) -> dict[str, Any]:
+    """``magbench show --json``: the run, its results by method, measurements, events,
+    certificates and (given) the check of its chain and seal."""
     run = store.get_run(key)
     results: dict[str, Any] = {}
     for stored in store.results(run.ref):
@@ -96,7 +101,17 @@ def show_document(store: Store, key: str) -> dict[str, Any]:
             "run": run_json(store, run), "results": results,
             "measurements": [dataclasses.asdict(m) for m in store.measurements(run.ref)],
             "events": [dataclasses.asdict(e) for e in store.events(run.ref)],
-            "certificates": [certificate_json(c) for c in store.certificates(run.ref)]}
+            "certificates": [certificate_json(c) for c in store.certificates(run.ref)],
+            **({"integrity": integrity_json(integrity)} if integrity else {})}
+
+
+def integrity_json(status: ChainStatus) -> dict[str, Any]:
+    """The chain and seal check: ``state`` (sealed, unsealed, tampered, untrusted, none),
+    ``records`` stored, ``verified`` from the first, ``signer``, ``trusted`` (null: no lab
+    CA to check it against), ``problem`` and ``text`` (as ``show`` prints it)."""
+    return {"state": status.state, "records": status.records, "verified": status.verified,
+            "signer": status.signer, "trusted": status.trusted, "problem": status.problem,
+            "text": status.describe()}
 
 
 def certificate_json(cert: StoredCertificate) -> dict[str, Any]:

@@ -267,7 +267,7 @@ def test_a_failed_commit_is_reported_and_its_rows_retried(store: Store,
     ref = new_run(store)
     insert = store._insert_samples
 
-    def broken(rows: list) -> None:
+    def broken(run: object, rows: list) -> None:
         raise sqlite3.OperationalError("disk I/O error")
 
     monkeypatch.setattr(store, "_insert_samples", broken)
@@ -470,7 +470,8 @@ def test_the_audit_trail_follows_the_run(store: Store, tmp_path: Path) -> None:
     assert entries[0].actor == "alice" and entries[-1].actor == "tester"
     assert entries[2].detail["sha256"] == hashlib.sha256(out.read_bytes()).hexdigest()
     assert entries[2].detail["rows"] == 40
-    assert entries[3].detail == {"status": "finished", "outcome": "completed", "verdict": "none"}
+    assert entries[3].detail == {"status": "finished", "outcome": "completed", "verdict": "none",
+                                 "sealed_by": None}
     assert [e.action for e in store.audit()] == ["store.create"] + [e.action for e in entries]
 
 

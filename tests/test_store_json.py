@@ -22,7 +22,7 @@ from sim_drivers.datasets import full_attitude
 
 RUN_KEYS = {f.name for f in dataclasses.fields(Run)} | {"state", "sensor_serial"}
 SHOW_KEYS = {"schema_version", "read_only", "run", "results", "measurements", "events",
-             "certificates"}
+             "certificates", "integrity"}
 
 
 def strict(text: str) -> Any:
@@ -54,6 +54,8 @@ def test_show_json_of_a_calibration_run_gives_calibrate_json_per_method(
     uid = summary.run.uid
     doc = magbench_json(capsys, "show", uid, "--json", "--config", cfg)
     assert set(doc) == SHOW_KEYS and doc["schema_version"] == 1 and doc["read_only"] is False
+    assert doc["integrity"]["state"] == "unsealed"  # no bench key beside this store
+    assert doc["integrity"]["verified"] == doc["integrity"]["records"] > 3
 
     record = doc["run"]
     assert set(record) == RUN_KEYS

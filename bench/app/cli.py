@@ -130,6 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--operator", default=None, help="operator name for the record")
     run.add_argument("--interactive", action="store_true",
                      help="with --sim: answer the prompts at the terminal yourself")
+    run.add_argument("--keys", type=Path, metavar="DIR",
+                     help="the keys folder whose bench key seals the run (default: keys/ "
+                          "beside the store)")
+    run.add_argument("--passphrase-file", type=Path, metavar="FILE",
+                     help="the bench key's passphrase (or MAGBENCH_KEY_PASSPHRASE; default: "
+                          "a prompt)")
     run.set_defaults(func=cmd_run)
 
     procs = sub.add_parser("procedures", help="the procedures and their parameters")
@@ -148,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--config", type=Path, metavar="FILE")
     show.add_argument("--json", action="store_true",
                       help="print run, results, measurements and events as JSON")
+    show.add_argument("--keys", type=Path, metavar="DIR",
+                      help="the keys folder whose lab CA checks the run's seal (default: "
+                           "keys/ beside the store)")
     show.set_defaults(func=store_commands.cmd_show)
 
     export = sub.add_parser("export", help="export a run's samples")

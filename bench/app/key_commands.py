@@ -17,9 +17,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from bench.chain import Trust
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
-from bench.keys import REVOCATION_REASONS, InitResult, KeyStore
+from bench.keys import REVOCATION_REASONS, InitResult, KeySigner, KeyStore
 
 KEY_ENV = "MAGBENCH_KEY_PASSPHRASE"
 CA_ENV = "MAGBENCH_CA_PASSPHRASE"
@@ -61,6 +62,24 @@ def keys_folder(args: argparse.Namespace, config: BenchConfig | None = None) -> 
         return Path(args.keys)
     config = config or load_config(getattr(args, "config", None))
     return Path(config.store.path).parent / "keys"
+
+
+def bench_sealer(args: argparse.Namespace, config: BenchConfig) -> KeySigner | None:
+    """The bench key to seal runs with (its passphrase asked for now, before anything
+    moves), or None when this bench has no key: its runs are then recorded unsealed."""
+    keys = KeyStore(keys_folder(args, config))
+    if not keys.has_bench:
+        return None
+    return keys.bench_signer(read_passphrase(getattr(args, "passphrase_file", None), KEY_ENV,
+                                             "Bench key passphrase (seals the run): ",
+                                             option="--passphrase-file"))
+
+
+def lab_trust(args: argparse.Namespace, config: BenchConfig) -> Trust | None:
+    """How to check a seal's or a signature's certificate: against the lab CA of the keys
+    folder, or None where there is no CA (the signature is still checked)."""
+    keys = KeyStore(keys_folder(args, config))
+    return keys.trust_at if keys.has_ca else None
 
 
 def _ca_passphrase(args: argparse.Namespace, *, confirm: bool = False) -> str:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import records as rec
+from bench.app.key_commands import bench_sealer, keys_folder
 from bench.app.operators import TerminalOperator
 from bench.app.session import (
     SIM_SPEED,
@@ -26,6 +27,7 @@ from bench.app.session import (
     open_bench,
     sim_operator,
 )
+from bench.chain import Sealer
 from bench.config import load_config
 from bench.engine import RunSummary, run_procedure
 from bench.errors import DeviceUnavailable, UserInputError
@@ -73,14 +75,16 @@ def run_from_cli(args: argparse.Namespace) -> int:
         from sim_drivers.scenario import load_scenario
         scenario = load_scenario(args.scenario)
     reference = config.reference_field()
+    sealer = bench_sealer(args, config)
     with Store.open(config.store.path) as store:
         for run in store.mark_interrupted():
             print(f"note: run {run.uid} was left running by a process that ended; marked "
                   "interrupted (its samples are kept)")
         summary = execute(procedure, params, store, config, reference, args.sim,
                           args.speed or SIM_SPEED, scenario, args.operator, args.interactive,
-                          lockstep=args.lockstep)
+                          lockstep=args.lockstep, sealer=sealer)
         print(format_summary(summary, store.path, args.config))
+        print(seal_line(store, summary.run, sealer, keys_folder(args, config)))
     if summary.status == "aborted":
         return EXIT_ABORTED
     if summary.status != "finished" or summary.verdict == "fail":
@@ -91,7 +95,7 @@ def run_from_cli(args: argparse.Namespace) -> int:
 def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, reference: Any,
             sim: bool, speed: float, scenario: Any = None, operator_name: str | None = None,
             interactive: bool = False, progress: Any = None, operator: Any = None,
-            lockstep: bool = False) -> RunSummary:
+            lockstep: bool = False, sealer: Sealer | None = None) -> RunSummary:
     """One run on the configured (or simulated) bench, recorded in ``store``."""
     with open_bench(config, sim=sim, speed=speed, scenario=scenario,
                     lockstep=lockstep) as bench:
@@ -99,24 +103,35 @@ def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, r
             operator = sim_operator(bench.sim) if sim and not interactive \
                 else TerminalOperator()
         return execute_on(bench, procedure, params, store, reference, operator,
-                          operator_name, progress)
+                          operator_name, progress, sealer=sealer)
 
 
 def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], store: Store,
                reference: Any, operator: Any, operator_name: str | None = None,
                progress: Any = None, stop: Any = None,
-               subscribers: Sequence[rec.Subscriber] = ()) -> RunSummary:
+               subscribers: Sequence[rec.Subscriber] = (),
+               sealer: Sealer | None = None) -> RunSummary:
     """One run on an open bench (several runs may share one); ``subscribers`` get the run's
-    records besides the store and the progress lines."""
+    records besides the store and the progress lines; ``sealer`` seals it at its end."""
     try:
         return run_procedure(
             procedure, params, store=store, devices=bench.devices, operator=operator,
             config=bench.config, reference=reference, operator_name=operator_name,
             subscribers=[progress_lines(progress or ProgressPrinter()), *subscribers],
-            stop=stop)
+            stop=stop, sealer=sealer)
     except DeviceError as exc:  # only the identity request before the run can raise one
         raise DeviceUnavailable(f"sensor sub: {exc}; check its cable and [sensor] port"
                                 ) from None
+
+
+def seal_line(store: Store, run: Any, sealer: Sealer | None, keys: Path) -> str:
+    """Whether the run's records are sealed, in one line."""
+    seal = store.seal(run)
+    if seal is not None:
+        return f"records: {seal.n} chained, sealed by {seal.signer}"
+    why = f"no bench key in {keys} (`magbench keys init` makes one)" if sealer is None \
+        else "its end was not recorded"
+    return f"records: chained, not sealed: {why}; an unsealed run cannot be approved"
 
 
 def format_summary(summary: RunSummary, store_path: Path, config_path: Path | None = None

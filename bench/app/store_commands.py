@@ -12,14 +12,16 @@ import argparse
 import sys
 from pathlib import Path
 
+from bench.app.key_commands import lab_trust
+from bench.chain import verify_run
+from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
 
 
-def _store(config_path: Path | None):
-    from bench.config import load_config
+def _store(config_path: Path | None, config: BenchConfig | None = None):
     from bench.store import Store
 
-    store = Store.open_reader(load_config(config_path).store.path)
+    store = Store.open_reader((config or load_config(config_path)).store.path)
     for note in store.notes:
         print(f"magbench: note: {note}", file=sys.stderr)
     try:
@@ -54,11 +56,13 @@ def cmd_runs(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from reports.run_report import format_run, show_document, to_json_text
 
-    with _store(args.config) as store:
+    config = load_config(args.config)
+    with _store(args.config, config) as store:
+        integrity = verify_run(store, args.run, lab_trust(args, config))
         if args.json:
-            print(to_json_text(show_document(store, args.run)))
+            print(to_json_text(show_document(store, args.run, integrity)))
         else:
-            print(format_run(store, args.run))
+            print(format_run(store, args.run, integrity))
     return 0
 
 
