@@ -253,6 +253,9 @@ def _figures(store: Store, summary: Any, procedure: str, tap: _TruthTap, scenari
                                  "rejected_seq")))
     figures["link.bad_checksum"] = _figure("link.bad_checksum", link.get("bad_checksum", 0))
     figures["recoveries"] = _figure("recoveries", len(store.events(summary.run, "recovery")))
+    for m in store.measurements(summary.run):  # a verification's or noise check's figures
+        name = "measure." + "_".join(m.name.split())
+        figures[name] = {"value": float(m.value), "unit": m.unit, "better": "lower"}
     results = store.results(summary.run)
     if not results or len(samples) == 0:
         return figures
