@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo test lint bench nightly clean
 
 install: $(STAMP)
 
@@ -25,6 +25,9 @@ test: install
 bench: install
 	$(BIN)/python -m pip install --quiet -e '.[test,benchmark]'
 	$(BIN)/python benchmarks/run_all.py
+
+nightly: install
+	$(BIN)/magbench nightly --out nightly
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
