@@ -218,3 +218,19 @@ def test_the_default_set_has_the_scenarios_the_issue_asks_for() -> None:
     assert any(s.injections for s in names.values())  # CRC-valid garbage
     assert any(set(s.parameters.get("methods", ())) & {"pso", "so", "iso"}
                for s in names.values())
+
+
+def test_a_case_past_its_timeout_is_an_infrastructure_error(scenarios, tmp_path) -> None:
+    out = tmp_path / "out"
+    assert main(["nightly", "--scenarios", str(scenarios), "--only", "noisy", "--seeds", "1",
+                 "--timeout", "0.001", "--out", str(out), "--history",
+                 str(tmp_path / "h.sqlite")]) == 4
+    [case] = json.loads((out / "nightly.json").read_text(encoding="utf-8"))["cases"]
+    assert "longer than" in case["error"]
+
+
+def test_a_hung_worker_is_killed_at_the_hard_timeout(scenarios, tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(ex, "HARD_GRACE_S", 0.0)
+    spec = CaseSpec(str(scenarios / "short.toml"), 1, str(tmp_path), timeout_s=0.2)
+    [doc] = list(ex.run_local([spec], 1))
+    assert doc["error"].startswith("killed after") and not doc["passed"]

@@ -12,15 +12,20 @@ on a network you trust.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing
+import dataclasses
+import json
+import os
+import signal
 import subprocess
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 from bench import __version__
-from bench.app.nightly_case import CaseSpec, run_case
+from bench.app.nightly_case import CaseSpec, case_id, run_case
+from bench.app.nightly_scenarios import load
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -48,16 +53,54 @@ def worker_identity() -> tuple[str, str | None]:
 
 
 def run_local(specs: Sequence[CaseSpec], workers: int) -> Iterator[dict[str, Any]]:
-    """The cases on a pool of ``workers`` processes (spawned: no threads inherited), results
-    as they finish."""
-    ctx = multiprocessing.get_context("spawn")
+    """The cases, ``workers`` at a time, each in its own process (``nightly_worker``),
+    results as they finish.  A case still running ``HARD_GRACE`` after its timeout (the
+    case's own watchdog stops it at a step boundary) is killed with its process group and
+    reported as an error."""
+    with cf.ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(_run_in_process, spec) for spec in specs]
+        for future in cf.as_completed(futures):
+            yield future.result()
+
+
+HARD_GRACE_S = 60.0
+
+
+def _run_in_process(spec: CaseSpec) -> dict[str, Any]:
+    cid = f"{Path(spec.scenario_path).stem}.seed{spec.seed}"
+    work = Path(spec.out_dir) / "logs"
+    work.mkdir(parents=True, exist_ok=True)
+    result = work / f"{cid}.json"
+    result.unlink(missing_ok=True)
+    argv = [sys.executable, "-m", "bench.app.nightly_worker",
+            json.dumps(dataclasses.asdict(spec)), str(result)]
+    with open(work / f"{cid}.log", "wb") as log:
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                start_new_session=True, cwd=REPO)
+        try:
+            code = proc.wait(timeout=spec.timeout_s + HARD_GRACE_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            return _error_doc(spec, f"killed after {spec.timeout_s + HARD_GRACE_S:g} s "
+                                    f"(timeout {spec.timeout_s:g} s)")
     try:
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(run_case, spec) for spec in specs]
-            for future in cf.as_completed(futures):
-                yield future.result()
-    except cf.process.BrokenProcessPool as exc:
-        raise InfrastructureError(f"a worker process died ({exc})") from None
+        doc: dict[str, Any] = json.loads(result.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return _error_doc(spec, f"the worker process ended with code {code} and no result; "
+                                f"see {work / (cid + '.log')}")
+    result.unlink(missing_ok=True)
+    return doc
+
+
+def _error_doc(spec: CaseSpec, error: str) -> dict[str, Any]:
+    """A case that produced no result of its own: an infrastructure error (exit 4)."""
+    nsc = load(Path(spec.scenario_path))
+    return {"case_id": case_id(nsc.name, nsc.procedure, spec.seed), "scenario": nsc.name,
+            "procedure": nsc.procedure, "seed": spec.seed, "summary": nsc.summary,
+            "error": error, "checks": [], "figures": {}, "passed": False, "kept": [],
+            "cpu_s": 0.0, "wall_s": 0.0, "software_version": __version__,
+            "git_sha": git_sha()}
 
 
 def connect(address: str) -> Any:
