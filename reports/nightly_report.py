@@ -58,10 +58,16 @@ def trend_plot(series: Mapping[str, Sequence[tuple[str, float | None]]]) -> str 
         if floor and floor in series:
             pts = [(index[n], v) for n, v in series[floor] if v is not None]
             if pts:
-                ax.plot(*zip(*pts, strict=True), "k--", lw=1, label="noise floor")
+                ax.plot(*zip(*pts, strict=True), "k--", marker="x", lw=1,
+                        label="noise floor")
+        if floor and all(v > 0 for line in ax.get_lines() for v in line.get_ydata()) \
+                and ax.get_lines():
+            ax.set_yscale("log")  # a method far off the floor must not flatten the rest
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=6)
-        ax.set_xlabel("night", fontsize=7)
+        step = max(1, len(nights) // 6)
+        ax.set_xticks(range(0, len(nights), step),
+                      [n[:10] for n in nights[::step]], fontsize=6, rotation=30)
         ax.grid(True, lw=0.3, alpha=0.5)
     return _png(fig)
 
