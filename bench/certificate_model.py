@@ -9,12 +9,15 @@ number (and that the approval step signs).
 from __future__ import annotations
 
 import dataclasses
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 from bench.decision import overall
 
 CERTIFICATE_SCHEMA_VERSION = 1
+INTEGRITY_SCHEMA_VERSION = 1
 COVERAGE_FACTOR = 2.0  # k = 2: about 95 % for a normal distribution
 COVERAGE_PROBABILITY = 0.95
 
@@ -112,11 +115,46 @@ class Coefficients:
 
 @dataclass(frozen=True)
 class Approval:
-    """Filled by the approval step (the next issue); until then the block is blank."""
+    """Filled by ``certificate approve``; until then the block is blank and every page of
+    the PDF says DRAFT."""
 
     name: str | None = None
     role: str | None = None
-    approved_at: str | None = None
+    approved_at: str | None = None  # UTC ISO 8601
+
+
+@dataclass(frozen=True)
+class RunIntegrity:
+    """One run the certificate rests on, as its chain and seal stood when it was rendered."""
+
+    role: str  # "as-left verification", "calibration", "as-found verification"
+    run: str  # uid
+    state: str  # bench.chain.ChainStatus.describe()
+    records: int
+    head: str | None  # the sealed head's digest (None: unsealed)
+    signer: str | None  # the bench that sealed it
+    signature: str | None = None  # the seal's signature, hex
+    sealed_at: str | None = None
+
+
+@dataclass(frozen=True)
+class Integrity:
+    """What the PDF carries besides the certificate: the runs' seals and the digest of the
+    DCC attached to it (``certificate verify`` checks both)."""
+
+    runs: tuple[RunIntegrity, ...]
+    dcc_name: str
+    dcc_sha256: str
+
+    def to_dict(self, number: str) -> dict[str, Any]:
+        return {"schema_version": INTEGRITY_SCHEMA_VERSION, "certificate": number,
+                "dcc": {"name": self.dcc_name, "sha256": self.dcc_sha256},
+                "runs": [dataclasses.asdict(r) for r in self.runs]}
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any]) -> Integrity:
+        return cls(tuple(RunIntegrity(**r) for r in doc["runs"]), doc["dcc"]["name"],
+                   doc["dcc"]["sha256"])
 
 
 @dataclass(frozen=True)
@@ -143,11 +181,43 @@ class Certificate:
     recommendation: str | None  # e.g. a site survey when U makes conformity undecidable
     software_version: str
     approval: Approval = field(default_factory=Approval)
+    replaces: str | None = None  # an amendment: the number of the certificate it replaces
+    amendment: str | None = None  # why it was amended
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-ready), the stored and signed form."""
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any]) -> Certificate:
+        """The certificate as stored (``to_dict``): approval and amendment re-render it
+        from what was issued, not from today's configuration."""
+        return _build(cls, doc)
+
+    @property
+    def draft(self) -> bool:
+        return not self.approval.name
+
     @property
     def conforms(self) -> str:
         return self.as_left.verdict
+
+
+def _build(tp: Any, value: Any) -> Any:
+    """``value`` (plain JSON data) as type ``tp``: dataclasses, tuples and optionals."""
+    if value is None:
+        return None
+    if dataclasses.is_dataclass(tp):
+        hints = typing.get_type_hints(tp)
+        return tp(**{f.name: _build(hints[f.name], value[f.name])
+                     for f in dataclasses.fields(tp) if f.name in value})
+    origin = typing.get_origin(tp)
+    if origin in (types.UnionType, typing.Union):
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _build(inner[0], value) if len(inner) == 1 else value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_build(args[0], v) for v in value)
+        return tuple(_build(a, v) for a, v in zip(args, value, strict=True))
+    return value

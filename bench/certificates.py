@@ -20,6 +20,7 @@ import numpy as np
 from bench import __version__
 from bench import certificate_model as cm
 from bench.calibration.params import pack
+from bench.chain import Trust, verify_run
 from bench.config import BenchConfig
 from bench.decision import UNDECIDED, Rule
 from bench.engine import REFERENCE_USED
@@ -298,3 +299,29 @@ def build_certificate(store: Store, config: BenchConfig, verification: str, *,
 
 __all__ = ["build_certificate", "check_subject", "checks", "conformity_statement",
            "find_as_found"]
+
+
+def certificate_runs(cert: cm.Certificate) -> list[tuple[str, str]]:
+    """(role, uid) of every run the certificate rests on."""
+    runs = [("as-left verification", cert.as_left.run), ("calibration", cert.calibration_run)]
+    if cert.as_found is not None:
+        runs.append(("as-found verification", cert.as_found.run))
+    return runs
+
+
+def run_integrity(store: Store, cert: cm.Certificate, trust: Trust | None
+                  ) -> tuple[tuple[cm.RunIntegrity, ...], list[str]]:
+    """The runs' chains and seals as they stand, and what keeps them from being approved
+    (an unsealed, tampered or untrusted run; empty when every one is sealed and trusted)."""
+    runs, problems = [], []
+    for role, uid in certificate_runs(cert):
+        status = verify_run(store, uid, trust)
+        seal = store.seal(uid) if status.state == "sealed" else None
+        runs.append(cm.RunIntegrity(
+            role, uid, status.describe(), status.records,
+            None if seal is None else seal.head, None if seal is None else seal.signer,
+            None if seal is None else seal.signature.hex(),
+            None if seal is None else seal.sealed_at))
+        if not status.ok:
+            problems.append(f"{role} run {uid}: {status.describe()}")
+    return tuple(runs), problems

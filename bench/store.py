@@ -61,6 +61,7 @@ from bench.store_schema import (
     RUN_STATUSES,
     SCHEMA_VERSION,
     AuditEntry,
+    CertificateAction,
     Event,
     Measurement,
     Run,
@@ -774,30 +775,59 @@ class Store:
         return f"{prefix}-{year:04d}-{int(seq) + 1:04d}"
 
     def add_certificate(self, number: str, run: RunKey, document: dict[str, Any],
-                        files: dict[str, bytes]) -> StoredCertificate:
+                        files: dict[str, bytes], *, replaces: str | None = None,
+                        reason: str | None = None) -> StoredCertificate:
         """Record an issued certificate with its files; a number taken meanwhile raises
-        ``CertificateNumberTaken`` (render again with the next one)."""
+        ``CertificateNumberTaken`` (render again with the next one).  An amendment names
+        the certificate it ``replaces`` and why: that one gets its ``amend`` action in the
+        same transaction."""
         prefix, year, seq = _certificate_parts(number)
         ref = self._ref(run)
+        old = None if replaces is None else self.certificate(replaces)
         try:
             with self._tx() as conn:
                 cur = conn.execute(
                     "INSERT INTO certificates (number, prefix, year, seq, run_id, issued_at, "
-                    "issued_by, document) VALUES (?,?,?,?,?,?,?,?)",
-                    (number, prefix, year, seq, ref.id, _now(), self.actor, _json(document)))
+                    "issued_by, document, replaces) VALUES (?,?,?,?,?,?,?,?,?)",
+                    (number, prefix, year, seq, ref.id, _now(), self.actor, _json(document),
+                     replaces))
                 cert_id = int(cur.lastrowid)
-                conn.executemany(
-                    "INSERT INTO certificate_files (certificate_id, name, sha256, content) "
-                    "VALUES (?,?,?,?)",
-                    [(cert_id, name, hashlib.sha256(data).hexdigest(), data)
-                     for name, data in files.items()])
+                self._add_files(conn, cert_id, files)
                 self._audit(conn, "certificate.issue", ref.id,
-                            {"number": number, "files": sorted(files)})
+                            {"number": number, "files": sorted(files), "replaces": replaces})
+                if old is not None:
+                    self._add_action(conn, old, "amend", reason, {"replaced_by": number})
         except sqlite3.IntegrityError as exc:
             if "certificates" in str(exc) or "UNIQUE" in str(exc):
                 raise CertificateNumberTaken(number) from None
             raise
         return self.certificate(number)
+
+    def add_certificate_action(self, number: str, action: str, reason: str | None = None,
+                               data: Any = None, files: dict[str, bytes] | None = None,
+                               actor: str | None = None) -> StoredCertificate:
+        """Record an approval (with the signed files) or a withdrawal of a certificate."""
+        cert = self.certificate(number)
+        with self._tx() as conn:
+            self._add_action(conn, cert, action, reason, data, actor)
+            self._add_files(conn, cert.id, files or {})
+        return self.certificate(number)
+
+    def _add_action(self, conn: sqlite3.Connection, cert: StoredCertificate, action: str,
+                    reason: str | None, data: Any, actor: str | None = None) -> None:
+        conn.execute("INSERT INTO certificate_actions (certificate_id, action, t, actor, "
+                     "reason, data) VALUES (?,?,?,?,?,?)",
+                     (cert.id, action, _now(), actor or self.actor, reason,
+                      _json_or_null(data)))
+        self._audit(conn, f"certificate.{action}", cert.run_id,
+                    {"number": cert.number, "reason": reason}, actor=actor)
+
+    @staticmethod
+    def _add_files(conn: sqlite3.Connection, cert_id: int, files: dict[str, bytes]) -> None:
+        conn.executemany("INSERT INTO certificate_files (certificate_id, name, sha256, "
+                         "content) VALUES (?,?,?,?)",
+                         [(cert_id, name, hashlib.sha256(data).hexdigest(), data)
+                          for name, data in files.items()])
 
     def _has_table(self, name: str) -> bool:
         """False for a table a read-only older store does not have yet."""
@@ -841,8 +871,16 @@ class Store:
         files = {name: digest for name, digest in self._rows(
             "SELECT name, sha256 FROM certificate_files WHERE certificate_id = ? ORDER BY id",
             (r["id"],))}
+        actions = tuple(
+            CertificateAction(a["id"], a["action"], a["t"], a["actor"], a["reason"],
+                              _load(a["data"]))
+            for a in (self._query("SELECT * FROM certificate_actions WHERE certificate_id = ? "
+                                  "ORDER BY id", (r["id"],))
+                      if self._has_table("certificate_actions") else []))
         return StoredCertificate(r["id"], r["number"], r["run_id"], r["issued_at"],
-                                 r["issued_by"], _load(r["document"]), files)
+                                 r["issued_by"], _load(r["document"]), files,
+                                 r["replaces"] if "replaces" in r.keys() else None,  # noqa: SIM118 (a Row)
+                                 actions)
 
 
 # --- the nightly campaign's trends ----------------------------------------------------------

@@ -338,6 +338,18 @@ class Measurement:
 
 
 @dataclass(frozen=True)
+class CertificateAction:
+    """An approval, amendment or withdrawal of a certificate (append-only, like the rest)."""
+
+    id: int
+    action: str  # approve, amend (this one was replaced), withdraw
+    t: str
+    actor: str
+    reason: str | None
+    data: Any
+
+
+@dataclass(frozen=True)
 class StoredCertificate:
     id: int
     number: str
@@ -346,6 +358,21 @@ class StoredCertificate:
     issued_by: str
     document: dict[str, Any]
     files: dict[str, str]  # name → sha256 of its bytes
+    replaces: str | None = None  # an amendment: the number it replaces
+    actions: tuple[CertificateAction, ...] = ()
+
+    def action(self, name: str) -> CertificateAction | None:
+        """The first ``approve``, ``amend`` or ``withdraw`` of it, or None."""
+        return next((a for a in self.actions if a.action == name), None)
+
+    @property
+    def state(self) -> str:
+        """withdrawn, replaced (amended), approved or draft: the first that applies."""
+        for action, state in (("withdraw", "withdrawn"), ("amend", "replaced"),
+                              ("approve", "approved")):
+            if self.action(action):
+                return state
+        return "draft"
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,9 @@
 Every item ISO/IEC 17025 §7.8.2.1 and §7.8.4.1 asks for, in the order a reader looks for
 them: who and what, the conformity statement, the results as found and as left with their
 expanded uncertainties, the coefficients, conditions and traceability, the decision rule,
-then the approval block and a clear end.  The certificate number and "Page x of y" are on
-every page.  The font is DejaVu Sans from matplotlib's own files, so µ, °, ≤ and Δ print
+then the approval block, the runs' seals and the DCC's digest, and a clear end.  The
+certificate number and "Page x of y" are on every page, and until it is approved every page
+says DRAFT.  The font is DejaVu Sans from matplotlib's own files, so µ, °, ≤ and Δ print
 on any machine that has magbench installed.
 """
 
@@ -165,7 +166,29 @@ def _results_table(results: cm.Results, st: dict[str, Any], width: float,
     return table
 
 
-def _story(cert: cm.Certificate, width: float) -> list[Any]:
+def _integrity(integrity: cm.Integrity, st: dict[str, Any], width: float) -> list[Any]:
+    rows = [["Run", "Role", "Records", "Seal"]]
+    for r in integrity.runs:
+        seal = (f"sealed by {r.signer}; head {r.head}" if r.head else r.state)
+        rows.append([r.run, r.role, str(r.records), Paragraph(_esc(seal), st["cell"])])
+    return [
+        Paragraph("Records and integrity", st["h2"]),
+        Paragraph("Each run's records are chained by SHA-256 digests as they are stored, and "
+                  "the bench that made the run signed the last digest (its seal). "
+                  "<i>magbench certificate verify</i> checks the signature of this file "
+                  "against the laboratory's CA, the attached DCC against the digest below, "
+                  "and each run's records against its seal.", st["body"]),
+        Spacer(1, 2 * mm),
+        _grid(rows, [0.2 * width, 0.2 * width, 0.1 * width, 0.5 * width], st,
+              align_right=[2]),
+        Spacer(1, 1.5 * mm),
+        Paragraph(f"Attached DCC {_esc(integrity.dcc_name)}: SHA-256 "
+                  f"{integrity.dcc_sha256}", st["small"]),
+    ]
+
+
+def _story(cert: cm.Certificate, width: float,
+           integrity: cm.Integrity | None = None) -> list[Any]:
     st = _styles()
     lab, item, cond = cert.laboratory, cert.item, cert.conditions
     story: list[Any] = [
@@ -195,6 +218,11 @@ def _story(cert: cm.Certificate, width: float) -> list[Any]:
         ], st, width),
         Paragraph(_esc(cert.conformity), st["statement"]),
     ]
+    if cert.replaces:
+        story.insert(-1, Paragraph(f"<b>This certificate replaces certificate "
+                                   f"{_esc(cert.replaces)}</b>, which is no longer valid. "
+                                   f"Reason for the amendment: {_esc(cert.amendment or '')}",
+                                   st["body"]))
     if cert.recommendation:
         story.append(Paragraph(f"<b>Recommendation:</b> {_esc(cert.recommendation)}",
                                st["body"]))
@@ -267,10 +295,12 @@ def _story(cert: cm.Certificate, width: float) -> list[Any]:
                 ("Authorised by", cert.approval.name or "pending approval"),
                 ("Role", cert.approval.role or "—"),
                 ("Date", cert.approval.approved_at or "—"),
-                ("Signature", "electronic signature of this file" if cert.approval.name
+                ("Signature", "electronic signature of this file (PAdES), issued by the "
+                              "laboratory's CA" if cert.approval.name
                  else "not yet approved: this certificate is not valid until approved"),
             ], st, width),
         ]),
+        *(_integrity(integrity, st, width) if integrity else []),
         Spacer(1, 5 * mm),
         Paragraph("The results relate only to the item calibrated. This certificate shall "
                   "not be reproduced except in full without the written approval of the "
@@ -288,6 +318,7 @@ class _NumberedCanvas(rl_canvas.Canvas):
     """Two passes: the page total is known only at the end ("Page x of y")."""
 
     number = ""
+    draft = False
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -314,11 +345,28 @@ class _NumberedCanvas(rl_canvas.Canvas):
         self.drawCentredString(width / 2, 10 * mm,
                                f"Certificate {self.number} — page {self._pageNumber} of "
                                f"{total} — not to be reproduced except in full")
+        if self.draft:
+            self._draft_mark(width, height)
+
+    def _draft_mark(self, width: float, height: float) -> None:
+        """DRAFT across the page and in the header: a draft must not pass for a
+        certificate, even printed one page at a time."""
+        self.saveState()
+        self.setFillColor(colors.red)
+        self.setFont(BOLD, 9)
+        self.drawCentredString(width / 2, height - 11 * mm, "DRAFT — NOT APPROVED, NOT VALID")
+        self.setFillColor(colors.Color(1, 0, 0, alpha=0.12))
+        self.setFont(BOLD, 110)
+        self.translate(width / 2, height / 2)
+        self.rotate(45)
+        self.drawCentredString(0, -35, "DRAFT")
+        self.restoreState()
 
 
-def certificate_pdf(cert: cm.Certificate, attachments: dict[str, bytes] | None = None
-                    ) -> bytes:
-    """The PDF bytes, with ``attachments`` (file name → bytes: the DCC) embedded."""
+def certificate_pdf(cert: cm.Certificate, attachments: dict[str, bytes] | None = None,
+                    integrity: cm.Integrity | None = None) -> bytes:
+    """The PDF bytes, with ``attachments`` (file name → bytes: the DCC, the integrity
+    record) embedded; ``integrity`` is also printed."""
     _register_fonts()
     buffer = io.BytesIO()
     doc = SimpleDocTemplate(buffer, pagesize=A4, leftMargin=MARGIN, rightMargin=MARGIN,
@@ -327,8 +375,9 @@ def certificate_pdf(cert: cm.Certificate, attachments: dict[str, bytes] | None =
                             author=cert.laboratory.name,
                             subject=f"{cert.item.model} serial {cert.item.serial}",
                             creator=f"magbench {cert.software_version}", invariant=1)
-    canvas_class = type("CertificateCanvas", (_NumberedCanvas,), {"number": cert.number})
-    doc.build(_story(cert, A4[0] - 2 * MARGIN), canvasmaker=canvas_class)
+    canvas_class = type("CertificateCanvas", (_NumberedCanvas,),
+                        {"number": cert.number, "draft": cert.draft})
+    doc.build(_story(cert, A4[0] - 2 * MARGIN, integrity), canvasmaker=canvas_class)
     if not attachments:
         return buffer.getvalue()
     writer = PdfWriter(clone_from=PdfReader(io.BytesIO(buffer.getvalue())))

@@ -1,6 +1,12 @@
-"""``magbench certificate issue``: the certificate of an as-left verification, as a PDF with
-its DCC attached, the DCC beside it, the coefficient files for the firmware and the
-uncertainty budget; all of them also kept in the store under the certificate's number.
+"""``magbench certificate issue | approve | amend | withdraw``: a certificate's life.
+
+``issue`` renders the certificate of an as-left verification as a draft (DRAFT on every
+page): the PDF with its DCC and integrity record attached, the DCC beside it, the
+coefficient files for the firmware and the uncertainty budget, all kept in the store under
+the number.  ``approve`` re-renders it with the approval block filled and signs the PDF
+(PAdES) with a registered approver's key; ``amend`` issues a new number that replaces it;
+``withdraw`` records that it is no longer valid.  Each is a record in the store.
+``certificate verify`` is in ``certificate_verify``.
 """
 
 from __future__ import annotations
@@ -8,27 +14,49 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
+import hashlib
 import json
 from pathlib import Path
+from typing import Any
 
-from bench.certificate_model import Certificate
-from bench.certificates import build_certificate, today
+from bench.app.key_commands import KEY_ENV, keys_folder, lab_trust, read_passphrase
+from bench.certificate_model import Approval, Certificate, Integrity
+from bench.certificates import build_certificate, certificate_runs, run_integrity, today
+from bench.chain import Trust
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
-from bench.store import CertificateNumberTaken, Store
+from bench.keys import Approver, KeyStore
+from bench.store import CertificateNumberTaken, Store, StoredCertificate
 from reports.certificate_pdf import certificate_pdf
 from reports.coefficients import coefficients_csv, coefficients_json
 from reports.dcc import dcc_xml
+from reports.pdf_signature import sign_pdf
 
 NUMBER_ATTEMPTS = 5  # another process may take the number between reading and recording
+APPROVED = "approved/"  # the store's name prefix of the approved (signed) files
 
 
-def render(cert: Certificate, budget_doc: dict) -> dict[str, bytes]:
-    """Every file of the certificate, by name."""
+def integrity_name(number: str) -> str:
+    return f"{number}.integrity.json"
+
+
+def certificate_files(cert: Certificate, integrity_runs: Any) -> tuple[bytes, bytes]:
+    """The PDF (the DCC and the integrity record attached) and the DCC."""
     n = cert.number
     dcc = dcc_xml(cert, country_code=cert.laboratory.country_code)
+    integrity = Integrity(tuple(integrity_runs), f"{n}.dcc.xml",
+                          hashlib.sha256(dcc).hexdigest())
+    record = (json.dumps(integrity.to_dict(n), indent=2) + "\n").encode()
+    pdf = certificate_pdf(cert, {f"{n}.dcc.xml": dcc, integrity_name(n): record}, integrity)
+    return pdf, dcc
+
+
+def render(cert: Certificate, budget_doc: dict, integrity_runs: Any = ()) -> dict[str, bytes]:
+    """Every file of the certificate, by name."""
+    n = cert.number
+    pdf, dcc = certificate_files(cert, integrity_runs)
     return {
-        f"{n}.pdf": certificate_pdf(cert, {f"{n}.dcc.xml": dcc}),
+        f"{n}.pdf": pdf,
         f"{n}.dcc.xml": dcc,
         f"{n}.coefficients.json": coefficients_json(cert),
         f"{n}.coefficients.csv": coefficients_csv(cert),
@@ -39,29 +67,119 @@ def render(cert: Certificate, budget_doc: dict) -> dict[str, bytes]:
 
 def issue(store: Store, config: BenchConfig, run: str, *, customer: str,
           received: dt.date, as_found: str | None, out: Path,
-          issued: str | None = None) -> tuple[Certificate, dict[str, Path]]:
-    """Build, render, record and write one certificate; returns it and its files."""
+          issued: str | None = None, trust: Trust | None = None
+          ) -> tuple[Certificate, dict[str, Path]]:
+    """Build, render, record and write one certificate (a draft); returns it and its
+    files.  ``trust`` checks the runs' seals for the record the PDF prints."""
     if not customer.strip():
         raise UserInputError("--customer: give the customer's name and address")
-    if not out.is_dir():
-        raise UserInputError(f"--out {out}: no such folder; create it or choose another")
+    _check_out(out)
     issued = issued or today()
     prefix = config.laboratory.certificate_prefix
     number = store.next_certificate_number(prefix, int(issued[:4]))
     cert, budget = build_certificate(store, config, run, number=number, customer=customer,
                                      received=received, as_found=as_found, issued=issued)
+    return _record(store, cert, budget.to_dict(), out, run_integrity(store, cert, trust)[0])
+
+
+def amend(store: Store, number: str, *, reason: str, out: Path,
+          customer: str | None = None, received: dt.date | None = None,
+          issued: str | None = None, trust: Trust | None = None
+          ) -> tuple[Certificate, dict[str, Path]]:
+    """A new certificate (a new number, a draft) that replaces ``number``, from the content
+    it was issued with; ``customer`` and ``received`` correct those two items."""
+    reason = _reason(reason)
+    old = store.certificate(number)
+    _refuse_unless(old, ("draft", "approved"), "amended")
+    _check_out(out)
+    issued = issued or today()
+    cert = Certificate.from_dict(old.document)
+    cert = dataclasses.replace(
+        cert, issued=issued, approval=Approval(), replaces=old.number, amendment=reason,
+        customer=customer.strip() if customer and customer.strip() else cert.customer,
+        received=received.isoformat() if received else cert.received)
+    budget = json.loads(store.certificate_file(number, f"{number}.uncertainty.json"))
+    budget.pop("certificate", None)
+    prefix = old.number.rsplit("-", 2)[0]
+    cert = dataclasses.replace(cert, number=store.next_certificate_number(prefix,
+                                                                          int(issued[:4])))
+    return _record(store, cert, budget, out, run_integrity(store, cert, trust)[0],
+                   replaces=old.number, reason=reason)
+
+
+def withdraw(store: Store, number: str, *, reason: str) -> StoredCertificate:
+    """Record that the certificate is withdrawn (no longer valid); it stays in the store."""
+    reason = _reason(reason)
+    cert = store.certificate(number)
+    _refuse_unless(cert, ("draft", "approved", "replaced"), "withdrawn")
+    return store.add_certificate_action(number, "withdraw", reason)
+
+
+def approve(store: Store, keys: KeyStore, number: str, approver: str, *, out: Path,
+            passphrase: Any, now: dt.datetime | None = None
+            ) -> tuple[Certificate, dict[str, Path]]:
+    """Sign the certificate as ``approver``; refused (UserInputError) unless they are a
+    current approver, operated none of its runs, and every run is sealed and trusted.
+    ``passphrase()`` is asked only once everything else has been checked."""
+    stored = store.certificate(number)
+    _refuse_unless(stored, ("draft",), "approved")
+    cert = Certificate.from_dict(stored.document)
+    person = _registered(keys, approver)
+    for role, uid in certificate_runs(cert):
+        operator = store.get_run(uid).operator
+        if _same_person(operator, person.name):
+            raise UserInputError(f"{person.name} is the operator of the {role} run {uid}: "
+                                 "the person who made the measurement cannot approve it; "
+                                 "ask another approver")
+    runs, problems = run_integrity(store, cert, keys.trust_at)
+    if problems:
+        raise UserInputError(f"certificate {number} cannot be approved: {problems[0]}"
+                             + (f" (and {len(problems) - 1} more)" if len(problems) > 1
+                                else "") + "; only sealed runs can be approved")
+    _check_out(out)
+    signer = keys.approver_signer(person.name, passphrase())
+    at = (now or dt.datetime.now(dt.UTC)).replace(microsecond=0)
+    approved = dataclasses.replace(cert, approval=Approval(person.name, person.role,
+                                                           at.isoformat()))
+    pdf, dcc = certificate_files(approved, runs)
+    signed = sign_pdf(pdf, signer, keys.ca_certificate(),
+                      reason=f"Approval of calibration certificate {number}",
+                      location=cert.laboratory.site or cert.laboratory.name)
+    files = {f"{number}.pdf": signed, f"{number}.dcc.xml": dcc}
+    parts = _write_parts(out, files)
+    try:
+        store.add_certificate_action(
+            number, "approve", None,
+            {"approver": person.name, "role": person.role, "serial": f"{person.serial:x}",
+             "approved_at": at.isoformat(), "document": approved.to_dict(),
+             "pdf_sha256": hashlib.sha256(signed).hexdigest(),
+             "dcc_sha256": hashlib.sha256(dcc).hexdigest()},
+            {APPROVED + name: data for name, data in files.items()}, actor=person.name)
+    except BaseException:
+        _remove(parts)
+        raise
+    return approved, {name: part.replace(out / name) for name, part in parts.items()}
+
+
+# --- helpers -----------------------------------------------------------------------------
+def _record(store: Store, cert: Certificate, budget_doc: dict, out: Path, runs: Any, *,
+            replaces: str | None = None, reason: str | None = None
+            ) -> tuple[Certificate, dict[str, Path]]:
+    """Render, record and write under the next free number (retried if taken meanwhile)."""
+    prefix, year = cert.number.rsplit("-", 2)[0], int(cert.issued[:4])
     for _ in range(NUMBER_ATTEMPTS):
-        files = render(cert, budget.to_dict())
+        files = render(cert, budget_doc, runs)
         taken = [out / name for name in files if (out / name).exists()]
         if taken:
             raise UserInputError(f"{taken[0]} exists; choose another --out folder")
         parts = _write_parts(out, files)
         try:
-            store.add_certificate(cert.number, cert.as_left.run, cert.to_dict(), files)
+            store.add_certificate(cert.number, cert.as_left.run, cert.to_dict(), files,
+                                  replaces=replaces, reason=reason)
         except CertificateNumberTaken:
             _remove(parts)
-            cert = dataclasses.replace(
-                cert, number=store.next_certificate_number(prefix, int(issued[:4])))
+            cert = dataclasses.replace(cert,
+                                       number=store.next_certificate_number(prefix, year))
             continue
         except BaseException:
             _remove(parts)
@@ -69,6 +187,57 @@ def issue(store: Store, config: BenchConfig, run: str, *, customer: str,
         return cert, {name: part.replace(out / name) for name, part in parts.items()}
     raise UserInputError("could not get a certificate number: other processes keep taking "
                          "them; try again")
+
+
+def _registered(keys: KeyStore, name: str) -> Approver:
+    current = [a for a in keys.approvers() if not a.revoked]
+    for a in current:
+        if _same_person(a.name, name):
+            return a
+    known = ", ".join(a.name for a in current) or "none yet"
+    raise UserInputError(f"{name!r} is not a registered approver (registered: {known}); "
+                         "the lab registers approvers with `magbench approvers add`")
+
+
+def _same_person(a: str, b: str) -> bool:
+    return " ".join(a.split()).casefold() == " ".join(b.split()).casefold()
+
+
+def _refuse_unless(cert: StoredCertificate, states: tuple[str, ...], doing: str) -> None:
+    if cert.state in states:
+        return
+    why = {"approved": f"it was approved by {_actor(cert, 'approve')}",
+           "withdrawn": f"it was withdrawn ({_reason_of(cert, 'withdraw')})",
+           "replaced": f"it was replaced by {replaced_by(cert)}",
+           "draft": "it is a draft (not approved)"}[cert.state]
+    raise UserInputError(f"certificate {cert.number} cannot be {doing}: {why}")
+
+
+def replaced_by(cert: StoredCertificate) -> str | None:
+    """The number of the amendment that replaced ``cert``, if any."""
+    amended = cert.action("amend")
+    return None if amended is None else (amended.data or {}).get("replaced_by")
+
+
+def _actor(cert: StoredCertificate, action: str) -> str:
+    a = cert.action(action)
+    return "?" if a is None else f"{a.actor} at {a.t[:16]}"
+
+
+def _reason_of(cert: StoredCertificate, action: str) -> str:
+    a = cert.action(action)
+    return "?" if a is None else f"{a.t[:10]}: {a.reason}"
+
+
+def _reason(text: str) -> str:
+    if not text.strip():
+        raise UserInputError("--reason: say why (it is printed on the record)")
+    return " ".join(text.split())
+
+
+def _check_out(out: Path) -> None:
+    if not out.is_dir():
+        raise UserInputError(f"--out {out}: no such folder; create it or choose another")
 
 
 def _write_parts(out: Path, files: dict[str, bytes]) -> dict[str, Path]:
@@ -91,17 +260,64 @@ def _remove(parts: dict[str, Path]) -> None:
         part.unlink(missing_ok=True)
 
 
+# --- the commands ------------------------------------------------------------------------
+def _verdict_text(cert: Certificate) -> str:
+    return {"pass": "conforms", "fail": "does NOT conform",
+            "undecided": "conformity undecided"}[cert.as_left.verdict]
+
+
+def _print_files(paths: dict[str, Path]) -> None:
+    for path in paths.values():
+        print(f"  {path}")
+
+
 def cmd_issue(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     with Store.open(config.store.path) as store:
         cert, paths = issue(store, config, args.run, customer=args.customer,
-                            received=args.received, as_found=args.as_found, out=args.out)
-    verdict = {"pass": "conforms", "fail": "does NOT conform",
-               "undecided": "conformity undecided"}[cert.as_left.verdict]
-    print(f"certificate {cert.number} for sub {cert.item.serial} ({verdict}; not valid until "
-          "approved)")
-    for path in paths.values():
-        print(f"  {path}")
+                            received=args.received, as_found=args.as_found, out=args.out,
+                            trust=lab_trust(args, config))
+    print(f"certificate {cert.number} for sub {cert.item.serial} ({_verdict_text(cert)}); "
+          "a DRAFT, not valid until approved (`magbench certificate approve`)")
+    _print_files(paths)
     if cert.recommendation:
         print(f"recommendation: {cert.recommendation}")
+    return 0
+
+
+def cmd_approve(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    keys = KeyStore(keys_folder(args, config))
+    if not keys.has_ca:
+        raise UserInputError(f"no lab CA in {keys.folder}: approvers need the lab's keys "
+                             "(`magbench keys init`, docs/keys.md), or give --keys DIR")
+    with Store.open(config.store.path) as store:
+        cert, paths = approve(
+            store, keys, args.number, args.approver, out=args.out,
+            passphrase=lambda: read_passphrase(args.passphrase_file, KEY_ENV,
+                                               f"Passphrase of {args.approver}'s key: "))
+    print(f"certificate {cert.number} approved by {cert.approval.name} "
+          f"({cert.approval.role}) at {cert.approval.approved_at}; signed (PAdES B-B)")
+    _print_files(paths)
+    return 0
+
+
+def cmd_amend(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    with Store.open(config.store.path) as store:
+        cert, paths = amend(store, args.number, reason=args.reason, out=args.out,
+                            customer=args.customer, received=args.received,
+                            trust=lab_trust(args, config))
+    print(f"certificate {cert.number} replaces {args.number} ({cert.amendment}); a DRAFT, "
+          f"not valid until approved; {args.number} is no longer valid")
+    _print_files(paths)
+    return 0
+
+
+def cmd_withdraw(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    with Store.open(config.store.path) as store:
+        cert = withdraw(store, args.number, reason=args.reason)
+    print(f"certificate {cert.number} withdrawn: {_reason_of(cert, 'withdraw')}; tell the "
+          "customer, and verify will report it withdrawn")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import importlib
 import json
 import logging
 import math
@@ -192,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="folder for the files (default: the current folder)")
     issue.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
     issue.set_defaults(func=cmd_certificate_issue)
+    add_certificate_parsers(cert_sub)
 
     config = sub.add_parser("config", help="bench configuration")
     config_sub = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -366,6 +368,62 @@ def cmd_run(args: argparse.Namespace) -> int:
     from bench.app.runner import run_from_cli
 
     return run_from_cli(args)
+
+
+def add_certificate_parsers(cert_sub: Any) -> None:
+    """``approve``, ``amend``, ``withdraw`` and ``verify`` under ``magbench certificate`` (the
+    modules that do them load only when one runs: they import ReportLab and pyhanko)."""
+    approve_p = cert_sub.add_parser("approve", help="approve a certificate: sign its PDF with "
+                                                    "a registered approver's key")
+    approve_p.add_argument("number", metavar="NUMBER", help="the certificate number")
+    approve_p.add_argument("--approver", required=True, metavar="NAME",
+                           help="a registered approver (`magbench approvers list`)")
+    approve_p.add_argument("--passphrase-file", type=Path, metavar="FILE",
+                           help="the approver key's passphrase (or "
+                                "MAGBENCH_KEY_PASSPHRASE; default: a prompt)")
+    approve_p.add_argument("--keys", type=Path, metavar="DIR",
+                           help="the keys folder (default: keys/ beside the store)")
+    approve_p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                           help="folder for the signed PDF and its DCC (default: the current "
+                                "folder; a draft there of the same name is replaced)")
+    approve_p.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
+    approve_p.set_defaults(func=_lazy("certificate_commands", "cmd_approve"))
+
+    amend_p = cert_sub.add_parser("amend", help="issue a new certificate that replaces one")
+    amend_p.add_argument("number", metavar="NUMBER", help="the certificate it replaces")
+    amend_p.add_argument("--reason", required=True, metavar="TEXT", help="why, as printed")
+    amend_p.add_argument("--customer", metavar="TEXT", help="a corrected customer")
+    amend_p.add_argument("--received", type=_date, metavar="YYYY-MM-DD",
+                         help="a corrected date of receipt")
+    amend_p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                         help="folder for the files (default: the current folder)")
+    amend_p.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
+    amend_p.set_defaults(func=_lazy("certificate_commands", "cmd_amend"))
+
+    withdraw_p = cert_sub.add_parser("withdraw", help="record that a certificate is withdrawn")
+    withdraw_p.add_argument("number", metavar="NUMBER")
+    withdraw_p.add_argument("--reason", required=True, metavar="TEXT", help="why, as recorded")
+    withdraw_p.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
+    withdraw_p.set_defaults(func=_lazy("certificate_commands", "cmd_withdraw"))
+
+    verify_p = cert_sub.add_parser("verify", help="check a certificate PDF: signature, DCC, "
+                                                  "the runs' seals, not withdrawn")
+    verify_p.add_argument("pdf", type=Path, metavar="FILE.pdf")
+    verify_p.add_argument("--config", type=Path, metavar="FILE",
+                          help="bench configuration: the store to check the runs against")
+    verify_p.add_argument("--keys", type=Path, metavar="DIR",
+                          help="the keys folder with the lab CA's certificate and CRL "
+                               "(default: keys/ beside the store)")
+    verify_p.add_argument("--json", action="store_true", help="print the checks as JSON")
+    verify_p.set_defaults(func=_lazy("certificate_verify", "cmd_verify"))
+
+
+
+def _lazy(module: str, name: str) -> Any:
+    """A command function of ``bench.app.<module>``, imported when the command runs."""
+    def command(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(f"bench.app.{module}"), name)(args)
+    return command
 
 
 def cmd_certificate_issue(args: argparse.Namespace) -> int:
