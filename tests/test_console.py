@@ -1,108 +1,312 @@
-"""The console driven as a technician would: pick, set parameters, start, answer, abort."""
+"""The console driven as a technician would, on the simulated bench in lock-step: the form,
+the prompts, the progress, STOP ALL from a text field and from a dialog, a pulled sensor
+cable, the layout at 80 × 24.  Waits are on state (with generous timeouts that only turn a
+hang into a failure), never on sleeps; times compared are the bench clock's."""
 
 from __future__ import annotations
 
+import asyncio
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from textual.widgets import Button
+import pytest
+from textual.widgets import Button, Input
 
 from bench.app.console.app import MagbenchConsole
-from bench.app.console.operator import AskScreen
-from bench.config import BenchConfig, StoreConfig
+from bench.app.console.operator import AskScreen, CertificateScreen, ConfirmScreen
+from bench.app.console.telemetry import POLL_S
+from bench.config import BenchConfig, StoreConfig, TurntableConfig
 from bench.store import Store
 
-
-def make_app(tmp_path: Path) -> MagbenchConsole:
-    return MagbenchConsole(BenchConfig(store=StoreConfig(path=str(tmp_path / "s.sqlite"))),
-                           sim=True, speed=50.0)
+FAST_SWEEP = {"magnet_positions": "1", "methods": "lm", "rate_deg_s": "30"}
 
 
-async def wait_for(pilot, condition, timeout_s: float = 60.0) -> None:
-    """Poll ``condition`` while the app runs; a timeout fails the test (and closing the
-    app then ends the run, so nothing is left waiting)."""
+def make_app(tmp_path: Path, **kwargs: Any) -> MagbenchConsole:
+    config = kwargs.pop("config", None) or BenchConfig(
+        store=StoreConfig(path=str(tmp_path / "s.sqlite")))
+    return MagbenchConsole(config, sim=kwargs.pop("sim", True), lockstep=True,
+                           report_dir=tmp_path, **kwargs)
+
+
+async def wait_for(pilot: Any, condition: Callable[[], object], timeout_s: float = 60.0
+                   ) -> None:
+    """Poll ``condition`` while the app runs; the timeout only turns a hang into a failure."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
             raise AssertionError("timed out")
-        await pilot.pause(0.05)
+        await pilot.pause(0.02)
 
 
-def dialog_ready(app: MagbenchConsole) -> bool:
-    screen = app.screen
-    return isinstance(screen, AskScreen) and bool(screen.query("#answer-0"))
+def scenario(coro: Callable[[], Any], timeout_s: float = 150.0) -> None:
+    asyncio.run(asyncio.wait_for(coro(), timeout_s))  # a hang fails, it never blocks CI
 
 
-async def answer_first(pilot, app: MagbenchConsole) -> None:
-    """Press the first answer of the open dialog, once it is on screen, and wait for it
-    to close."""
-    await wait_for(pilot, lambda: dialog_ready(app))
+async def start_sweep(pilot: Any, app: MagbenchConsole, **values: str) -> None:
+    """Fill the form, press F5, confirm."""
+    await wait_for(pilot, lambda: app.session.open)
+    form = main(app, "#launcher")
+    main(app, "#operator", Input).value = "Ada Lane"
+    form.select("azimuth-sweep")
+    await pilot.pause()
+    for name, value in values.items():
+        form.set_value(name, value)
+    await pilot.press("f5")
+    await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen)
+                   and bool(app.screen.query("#confirm")))
+    app.screen.query_one("#confirm", Button).press()
+    await wait_for(pilot, lambda: app.session.busy)
+
+
+def main(app: MagbenchConsole, selector: str, expect: Any = None) -> Any:
+    """A widget of the console's screen, also while a dialog is on top."""
+    return app.main(selector, expect)
+
+
+def dialog_open(app: MagbenchConsole) -> bool:
+    return isinstance(app.screen, AskScreen) and bool(app.screen.query("#answer-0"))
+
+
+async def answer(pilot: Any, app: MagbenchConsole) -> None:
+    await wait_for(pilot, lambda: dialog_open(app))
     dialog = app.screen
-    dialog.query_one("#answer-0", Button).press()  # a click lands only once laid out
+    dialog.query_one("#answer-0", Button).press()
     await wait_for(pilot, lambda: app.screen is not dialog)
 
 
-def test_a_sweep_runs_from_the_console_with_its_prompts_answered(tmp_path: Path) -> None:
-    import asyncio
+def mid_revolution(app: MagbenchConsole) -> bool:
+    bench = app.session.bench
+    if bench is None:
+        return False
+    outer = bench.sim.motion.snapshot().outer
+    sampling = app.telemetry.snapshot().sample is not None
+    return outer.moving and abs(outer.rate_deg_s) > 1.0 and sampling
 
-    async def scenario() -> None:
+
+def stored_run(tmp_path: Path) -> Any:
+    with Store.open(tmp_path / "s.sqlite") as store:
+        return store.list_runs(1)[0]
+
+
+def test_a_sweep_launched_from_the_form_answers_its_prompts_and_the_bar_advances(
+        tmp_path: Path) -> None:
+    async def run() -> None:
         app = make_app(tmp_path)
-        async with app.run_test(size=(140, 40)) as pilot:
-            app.query_one("#params").value = "magnet_positions=1 methods=lm iterations=10"
-            assert not app.query_one("#start").disabled
-            app.query_one("#start", Button).press()
-            answered = 0
+        async with app.run_test(size=(80, 24)) as pilot:
+            await start_sweep(pilot, app, **FAST_SWEEP)
+            seen = []
+            prompts = 0
             while app.last_summary is None:
-                await wait_for(pilot, lambda: dialog_ready(app) or app.last_summary is not None)
+                await wait_for(pilot, lambda: dialog_open(app) or app.last_summary is not None)
+                seen.append(main(app, "#progress").progress)
                 if app.last_summary is None:
-                    await answer_first(pilot, app)
-                    answered += 1
-            assert answered == 2  # place the magnet, then take it away
+                    await answer(pilot, app)
+                    prompts += 1
+            await wait_for(pilot, lambda: not main(app, "#start").disabled)
+            await pilot.pause(0.2)
+            seen.append(main(app, "#progress").progress)
+            assert prompts == 2  # place the magnet, then take it away
             assert app.last_summary.status == "finished", app.last_summary.outcome
-            await wait_for(pilot, lambda: not app.query_one("#start").disabled)
-        with Store.open(tmp_path / "s.sqlite") as store:
-            run = store.list_runs(1)[0]
-            assert run.status == "finished" and run.operator == "console"
+            assert seen == sorted(seen) and seen[0] < 50 and 50 in seen and seen[-1] == 100
+            assert "finished" in str(main(app, "#message").render())
+        run_ = stored_run(tmp_path)
+        assert run_.status == "finished" and run_.operator == "Ada Lane"
+        assert run_.parameters["rate_deg_s"] == 30.0
 
-    asyncio.run(asyncio.wait_for(scenario(), 150))  # a hang fails, it never blocks CI
+    scenario(run)
 
 
-def test_abort_in_the_console_stops_the_table_and_records_an_aborted_run(tmp_path: Path
-                                                                         ) -> None:
-    import asyncio
-
-    async def scenario() -> None:
+def test_the_form_refuses_a_bad_value_and_a_missing_operator_before_anything_moves(
+        tmp_path: Path) -> None:
+    async def run() -> None:
         app = make_app(tmp_path)
-        async with app.run_test(size=(140, 40)) as pilot:
-            app.query_one("#params").value = "magnet_positions=1 methods=lm"
-            app.query_one("#start", Button).press()
-            await answer_first(pilot, app)  # the magnet is placed: the revolution starts
-            await wait_for(pilot, lambda: app.bench is not None and app.bench.sim.motion
-                           .snapshot().outer.moving)
-            sim = app.bench.sim
-            await pilot.press("a")
+        async with app.run_test(size=(80, 24)) as pilot:
+            await wait_for(pilot, lambda: app.session.open)
+            form = main(app, "#launcher")
+            form.select("azimuth-sweep")
+            await pilot.pause()
+            await pilot.press("f5")
+            await pilot.pause()
+            assert "operator: type your name" in str(main(app, "#message").render())
+            main(app, "#operator", Input).value = "Ada"
+            form.set_value("rate_deg_s", "nan")
+            await pilot.pause()
+            assert main(app, "#param-rate_deg_s").has_class("-invalid")
+            await pilot.press("f5")
+            await pilot.pause()
+            text = str(main(app, "#message").render())
+            assert "rate_deg_s=nan: must be a finite number" in text
+            assert not isinstance(app.screen, ConfirmScreen) and not app.session.busy
+            assert not Path(tmp_path / "s.sqlite").exists() or not Store.open(
+                tmp_path / "s.sqlite").list_runs(1)
+
+    scenario(run)
+
+
+async def stop_all_mid_revolution(tmp_path: Path, pilot: Any, app: MagbenchConsole,
+                                  before: Callable[[], Any]) -> float:
+    """Start a sweep, wait until the table turns with samples coming, run ``before`` (set
+    the focus, open a dialog), press F9; returns the bench-clock time from STOP ALL to the
+    first status poll that read the outer axis at rest."""
+    polls: list[tuple[float, float, bool]] = []
+    update = app.telemetry.update
+
+    def logged(**fields: Any) -> None:
+        update(**fields)
+        if fields.get("table") is not None:
+            polls.append((fields["table_t"], fields["table"].outer.rate_deg_s,
+                          fields["table"].moving))
+    app.telemetry.update = logged  # type: ignore[method-assign]
+    await start_sweep(pilot, app, **FAST_SWEEP)
+    await answer(pilot, app)  # the magnet is placed: the revolution starts
+    await wait_for(pilot, lambda: mid_revolution(app))
+    sim = app.session.bench.sim
+    await before()
+    await pilot.press("f9")
+    sent = app.stop_sent_at
+    assert sent is not None
+    said = str(main(app, "#message").render())
+    assert "STOP ALL sent" in said or "aborted" in said, said  # the screen says so at once
+    await wait_for(pilot, lambda: app.last_summary is not None)
+    snap = sim.motion.snapshot()
+    assert snap.outer.rate_deg_s == 0.0 and not snap.outer.moving and not snap.inner.moving
+    assert app.last_summary.status == "aborted"
+    assert "operator abort" in app.last_summary.outcome
+    await wait_for(pilot, lambda: "aborted" in str(main(app, "#message").render()))
+    at_rest = next(t for t, rate, moving in polls if t >= sent and rate == 0 and not moving)
+    run_ = stored_run(tmp_path)
+    assert run_.status == "aborted"
+    return at_rest - sent
+
+
+def test_stop_all_from_a_text_field_stops_the_table_and_aborts_the_run(tmp_path: Path
+                                                                        ) -> None:
+    async def run() -> None:
+        app = make_app(tmp_path)
+        async with app.run_test(size=(80, 24)) as pilot:
+            async def focus_text() -> None:
+                field = main(app, "#param-seed", Input)
+                field.focus()
+                await pilot.pause()
+                assert app.focused is field
+
+            latency = await stop_all_mid_revolution(tmp_path, pilot, app, focus_text)
+            assert main(app, "#param-seed", Input).value == ""  # F9 was not typed
+            assert latency <= 1.0, latency  # 30°/s at 60°/s² stops in 0.5 s
+
+    scenario(run)
+
+
+def test_stop_all_with_a_dialog_open_stops_the_table_and_aborts_the_run(tmp_path: Path
+                                                                         ) -> None:
+    async def run() -> None:
+        app = make_app(tmp_path)
+        async with app.run_test(size=(80, 24)) as pilot:
+            async def open_dialog() -> None:
+                app.push_screen(CertificateScreen("R-test"))
+                await wait_for(pilot, lambda: bool(app.screen.query("#customer")))
+                app.screen.query_one("#customer", Input).focus()
+                await pilot.pause()
+
+            latency = await stop_all_mid_revolution(tmp_path, pilot, app, open_dialog)
+            assert latency <= 1.0, latency
+            assert isinstance(app.screen, CertificateScreen)  # not the run's: it stays
+            assert app.screen.query_one("#customer", Input).value == ""
+
+    scenario(run)
+
+
+def test_stop_all_while_a_question_is_open_closes_it_and_aborts(tmp_path: Path) -> None:
+    async def run() -> None:
+        app = make_app(tmp_path)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await start_sweep(pilot, app, **FAST_SWEEP)
+            await wait_for(pilot, lambda: dialog_open(app))
+            await pilot.press("f9")
             await wait_for(pilot, lambda: app.last_summary is not None)
             assert app.last_summary.status == "aborted"
-            assert "operator abort" in app.last_summary.outcome
-            snap = sim.motion.snapshot()
-            assert not snap.outer.moving and not snap.inner.moving
+            await wait_for(pilot, lambda: not isinstance(app.screen, AskScreen))
+            assert "stop failed" not in "\n".join(
+                e.message for e in Store.open(tmp_path / "s.sqlite").events(
+                    app.last_summary.run))
 
-    asyncio.run(asyncio.wait_for(scenario(), 150))  # a hang fails, it never blocks CI
+    scenario(run)
 
 
-def test_the_form_shows_the_highlighted_procedures_parameters(tmp_path: Path) -> None:
-    import asyncio
-
-    from textual.widgets import OptionList, Static
-
-    async def scenario() -> None:
+def test_a_pulled_sensor_cable_shows_link_lost_within_a_second(tmp_path: Path) -> None:
+    async def run() -> None:
         app = make_app(tmp_path)
-        async with app.run_test(size=(140, 40)) as pilot:
-            options = app.query_one("#procedures", OptionList)
-            names = list(app.procedures)
-            options.highlighted = names.index("noise-check")
-            await pilot.pause()
-            text = str(app.query_one("#param-help", Static).render())
-            assert "samples=100 (≥ 10, ≤ 100000)" in text and "limit_uT=0.2" in text
+        async with app.run_test(size=(80, 24)) as pilot:
+            await start_sweep(pilot, app, **FAST_SWEEP)
+            await answer(pilot, app)
+            await wait_for(pilot, lambda: mid_revolution(app))
+            bench = app.session.bench
+            bench.sim.sensor.unplug()
+            await wait_for(pilot, lambda: bench.sensor.link_lost)
+            lost_at = bench.clock.now()  # the driver knows: from here the panel must say it
+            await wait_for(pilot, lambda: "SUB   LINK LOST" in str(
+                main(app, "#status-panel").render()))
+            assert app.telemetry.snapshot().now - lost_at <= 1.0
+            await wait_for(pilot, lambda: app.last_summary is not None)
+            assert app.last_summary.status == "failed"
+            assert "lost link" in app.last_summary.outcome
+            assert not bench.sim.motion.snapshot().outer.moving
 
-    asyncio.run(scenario())
+    scenario(run)
+
+
+def test_the_status_panel_polls_at_5_hz_of_bench_time(tmp_path: Path) -> None:
+    async def run() -> None:
+        app = make_app(tmp_path)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await wait_for(pilot, lambda: app.telemetry.snapshot().polls >= 20)
+            s = app.telemetry.snapshot()
+            assert s.table_t is not None and s.link_t is not None
+            rate = (s.polls - 1) / s.now  # the first poll is at the session's start
+            assert rate >= 1 / POLL_S * 0.95, rate
+            await wait_for(pilot, lambda: "SN SIM-" in str(main(app, "#status-panel").render()))
+            panel = str(main(app, "#status-panel").render())
+            assert "TABLE ok" in panel and "e-stop ok" in panel and "SN SIM-" in panel
+
+    scenario(run)
+
+
+@pytest.mark.parametrize("pane", ["run-pane", "history-pane", "results-pane"])
+def test_at_80_by_24_every_pane_shows_start_progress_status_and_stop_all(
+        tmp_path: Path, pane: str) -> None:
+    async def run() -> None:
+        app = make_app(tmp_path, autostart=False)
+        async with app.run_test(size=(80, 24)) as pilot:
+            app.action_pane(pane)
+            await pilot.pause()
+            screen = app.screen.region
+            for selector in ("#status-panel", "#start", "#progress", "#stop-all",
+                             "#message", f"#{pane}"):
+                region = app.query_one(selector).region
+                assert region.area > 0 and screen.contains_region(region), selector
+            footer = app.screen.query_one("Footer")
+            assert screen.contains_region(footer.region)
+            keys = [b.description for _, b, *_ in app.active_bindings.values()]
+            assert "STOP ALL" in keys and "Start" in keys
+            for widget in app.screen.query("*"):
+                assert not widget.show_horizontal_scrollbar, widget
+
+    scenario(run, 60)
+
+
+def test_hardware_errors_are_shown_whole_with_their_brackets(tmp_path: Path) -> None:
+    async def run() -> None:
+        config = BenchConfig(store=StoreConfig(path=str(tmp_path / "s.sqlite")),
+                             turntable=TurntableConfig(transport="tcp", host="127.0.0.1",
+                                                       port=9, timeout_s=0.2, retries=0))
+        app = MagbenchConsole(config, sim=False)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await wait_for(pilot, lambda: app.session.ready.is_set())
+            await pilot.pause(0.3)
+            text = str(main(app, "#message").render())
+            assert "cannot open the bench: turntable at" in text
+            assert "[turntable] in the configuration" in text
+
+    scenario(run, 60)

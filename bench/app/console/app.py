@@ -1,183 +1,404 @@
-"""``magbench console``: the procedures, a parameters line, Start and Abort, and the log.
+"""``magbench console``: the technicians' console.
 
-The App owns the run (a thread worker); Abort sets the run's stop signal and stops the
-table at once, so a running move ends and the engine records the run as aborted.
+Every screen has the status panel on top, then Start, the progress bar and STOP ALL on one
+line, a message line, the pane (run, history or results) and the footer.  The console owns
+the bench session (``session.BenchSession``): the status panel reads the same device
+connections the runs use.  STOP ALL (F9) is a priority binding of the app, so neither a text
+field nor a dialog can take the key: it sends the turntable's stop-all from the console's
+own thread at once, then sets the run's stop signal (the engine records it aborted) and
+closes any open question.  It is a software stop: the hardware e-stop is the safety
+function, and the panel shows its input.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import datetime as dt
 import signal
 import threading
+from collections import deque
+from pathlib import Path
 from typing import Any
 
+from rich.text import Text
 from textual.app import App, ComposeResult
+from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import Button, Checkbox, Footer, Header, Input, OptionList, RichLog, Static
-from textual.widgets.option_list import Option
+from textual.widgets import Button, ContentSwitcher, DataTable, Footer, RichLog, Static
 
-from bench.app.console.operator import ConsoleOperator
-from bench.app.runner import execute_on, format_summary
-from bench.app.session import SIM_SPEED, open_bench, sim_operator
+from bench import records as rec
+from bench.app.console.history import (
+    HistoryTable,
+    ResultsView,
+    load_results,
+    load_runs,
+    write_report,
+)
+from bench.app.console.launcher import LauncherForm
+from bench.app.console.live_plot import LivePlot, PlotFeed
+from bench.app.console.operator import (
+    AskScreen,
+    CertificateScreen,
+    ConfirmScreen,
+    ConsoleOperator,
+)
+from bench.app.console.progress import ProgressModel, ProgressPanel
+from bench.app.console.session import BenchSession
+from bench.app.console.status_panel import StatusPanel
+from bench.app.console.telemetry import Telemetry, sample_tap
+from bench.app.runner import execute_on
+from bench.app.session import SIM_SPEED, BenchHandles, sim_operator
 from bench.config import BenchConfig
 from bench.engine import RunSummary
-from bench.errors import DeviceUnavailable, UserInputError
+from bench.errors import UserInputError
 from bench.store import Store
 from procedures import registry
 
+TICK_S = 0.1  # the status panel and the progress redraw at 10 Hz (the panel asks >= 5)
+PLOT_TICK_S = 0.5
 
-def parameter_help(procedure: Any) -> str:
-    """One line per parameter: name=default, then its limits (markup-free)."""
-    lines = []
-    for info in procedure.parameter_info():
-        limits = f" ({info.limits})" if info.limits else ""
-        lines.append(f"{info.name}={info.default}{limits}")
-    return "\n".join(lines) or "no parameters"
+
+def one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 class MagbenchConsole(App):
     TITLE = "magbench"
     CSS = """
-    #side { width: 44; padding: 0 1; }
-    #procedures { height: 14; }
-    #param-help { color: $text-muted; }
-    #log { border: round $accent; }
-    #buttons { height: auto; }
-    Button { margin-right: 1; }
+    #controls { height: 1; }
+    #controls Button { height: 1; border: none; min-width: 12; margin: 0 1 0 0; }
+    #start { width: 13; }
+    #stop-all { width: 14; margin: 0 0 0 1; text-style: bold; }
+    #message { height: auto; max-height: 4; }
+    #main { height: 1fr; }
+    #run-pane { height: 1fr; }
+    #run-right { width: 1fr; }
+    #log { height: 5; }
     """
-    BINDINGS = [("s", "start", "Start"), ("a", "abort", "Abort"), ("q", "quit", "Quit")]
+    BINDINGS = [
+        Binding("f9", "stop_all", "STOP ALL", priority=True, key_display="F9"),
+        Binding("f5", "start", "Start", key_display="F5"),
+        Binding("f2", "pane('run-pane')", "Run", key_display="F2"),
+        Binding("f3", "pane('history-pane')", "History", key_display="F3"),
+        Binding("f4", "pane('results-pane')", "Results", key_display="F4"),
+        Binding("ctrl+q", "quit", "Quit", priority=True, key_display="^q"),
+    ]
 
     def __init__(self, config: BenchConfig | None = None, sim: bool = True,
-                 speed: float = SIM_SPEED) -> None:
+                 speed: float = SIM_SPEED, lockstep: bool = False,
+                 autostart: bool = True, report_dir: Path | None = None) -> None:
         super().__init__()
         self.config = config or BenchConfig()
-        self.sim_default, self.speed = sim, speed
         self.procedures = registry()
+        self.telemetry = Telemetry()
+        self.session = BenchSession(self.config, sim=sim, speed=speed, lockstep=lockstep,
+                                    telemetry=self.telemetry)
+        self.autostart = autostart
+        self.report_dir = report_dir or Path.cwd()
         self.stop_signal = threading.Event()
-        self.bench: Any = None  # the open bench while a run is on
+        self.progress = ProgressModel()
+        self.plot_feed = PlotFeed()
         self.last_summary: RunSummary | None = None
+        self.stop_sent_at: float | None = None  # bench clock time of the last STOP ALL
+        self.selected_run: str | None = None
+        self._log_lines: deque[str] = deque(maxlen=500)
+        self._ui_calls: deque[tuple[Any, tuple[Any, ...]]] = deque()
+        self._message = Text("opening the bench …")
         self._quit_after_run = False
+        self._session_reported = False
         self.terminated = False  # ended by SIGTERM: the CLI exits 143
 
+    # --- layout ------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
-        yield Header()
-        with Horizontal():
-            with Vertical(id="side"):
-                yield Static("Procedure")
-                yield OptionList(*[Option(f"{name} — {p.summary}", id=name)
-                                   for name, p in self.procedures.items()], id="procedures")
-                yield Static("Parameters (key=value …)")
-                yield Input(placeholder="magnet_positions=2 methods=lm,auto", id="params")
-                yield Static("", id="param-help")
-                yield Checkbox("Simulated bench", value=self.sim_default, id="sim")
-                with Horizontal(id="buttons"):
-                    yield Button("Start", id="start", variant="success")
-                    yield Button("Abort", id="abort", variant="error", disabled=True)
-                yield Static("", id="status")
-            yield RichLog(id="log", wrap=True, markup=False)
+        yield StatusPanel(id="status-panel")
+        with Horizontal(id="controls"):
+            yield Button("F5 Start", id="start", variant="success")
+            yield ProgressPanel(id="progress-panel")
+            yield Button("F9 STOP ALL", id="stop-all", variant="error")
+        yield Static("", id="message", markup=False)
+        with ContentSwitcher(initial="run-pane", id="main"):
+            with Horizontal(id="run-pane"):
+                yield LauncherForm(self.procedures, id="launcher")
+                with Vertical(id="run-right"):
+                    yield LivePlot(self.plot_feed, id="plot")
+                    yield RichLog(id="log", wrap=True, markup=False, max_lines=500)
+            with Vertical(id="history-pane"):
+                yield HistoryTable(id="history")
+            with Vertical(id="results-pane"):
+                yield ResultsView(id="results")
         yield Footer()
 
     def on_mount(self) -> None:
-        self.query_one("#procedures", OptionList).highlighted = 0
+        if self.autostart:
+            self.session.start()
+        self.set_interval(TICK_S, self._tick)
+        self.set_interval(PLOT_TICK_S, self._plot_tick)
+        self.main("#results", ResultsView).show(Text("pick a run in History (F3) and "
+                                                          "press Enter"))
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             # SIGTERM (a service stop, a closed session) is Quit: abort the run, then exit
             asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, self.terminate)
+        self.main("#operator").focus()
+
+    def main(self, selector: Any, expect: Any = None) -> Any:
+        """A widget of the console's own screen (``App.query_one`` looks at the top one,
+        which is a dialog while one is open)."""
+        return self.screen_stack[0].query_one(selector, expect)
 
     def terminate(self) -> None:
         self.terminated = True
         self.action_quit()
 
-    def on_option_list_option_highlighted(self, event: OptionList.OptionHighlighted) -> None:
-        """The highlighted procedure's parameters, from its parameter model."""
-        procedure = self.procedures.get(str(event.option.id))
-        if procedure is not None:
-            self.query_one("#param-help", Static).update(parameter_help(procedure))
+    # --- the tick: everything live is drawn from the models here --------------------------
+    def _tick(self) -> None:
+        if not self.screen_stack or not self.screen_stack[0].query("#status-panel"):
+            return  # starting up or closing: nothing to draw on
+        while self._ui_calls:
+            fn, args = self._ui_calls.popleft()
+            fn(*args)
+        now = self.session.now()
+        self.main(StatusPanel).show(self.telemetry.snapshot(), now)
+        self.main(ProgressPanel).show(self.progress.state, now)
+        self._report_session()
+        log = self.main("#log", RichLog)
+        while self._log_lines:
+            log.write(Text(self._log_lines.popleft()))
+        self.main("#message", Static).update(self._message)
+        self.main("#start", Button).disabled = self.session.busy
 
-    def on_unmount(self) -> None:
-        """Closing the console ends a run still going (the engine stops the table)."""
-        self.stop_signal.set()
-        bench = self.bench
-        if bench is not None:
-            with contextlib.suppress(Exception):  # the run's own teardown stops it again
-                bench.turntable.stop_all()
+    def _plot_tick(self) -> None:
+        if self.screen_stack:
+            for plot in self.screen_stack[0].query(LivePlot):
+                plot.refresh_from_feed()
 
-    # --- actions -----------------------------------------------------------------------
+    def _report_session(self) -> None:
+        if self._session_reported or not self.session.ready.is_set():
+            return
+        self._session_reported = True
+        if self.session.error is not None:
+            self.say(f"cannot open the bench: {self.session.error}", "bold red")
+            self._log_lines.append(f"cannot open the bench: {self.session.error}")
+        else:
+            where = "simulated bench" if self.session.sim else "bench hardware"
+            self.say(f"{where} connected; fill the form and press F5 to start")
+        self._log_lines.extend(self.session.notes)
+
+    def say(self, text: str, style: str = "") -> None:
+        """The message line (whole, wrapped over up to four lines)."""
+        self._message = Text(text, style=style)
+        with contextlib.suppress(Exception):
+            self.main("#message", Static).update(self._message)
+
+    # --- actions ---------------------------------------------------------------------------
     def on_button_pressed(self, event: Button.Pressed) -> None:
         if event.button.id == "start":
             self.action_start()
-        elif event.button.id == "abort":
-            self.action_abort()
+        elif event.button.id == "stop-all":
+            self.action_stop_all()
+
+    def action_pane(self, pane: str) -> None:
+        self.main("#main", ContentSwitcher).current = pane
+        if pane == "history-pane":
+            self._refresh_history()
+            self.main("#history", HistoryTable).focus()
+        elif pane == "results-pane":
+            self.main("#results", ResultsView).focus()
+        else:
+            self.main("#procedures").focus()
 
     def action_start(self) -> None:
-        if self.bench is not None or self.query_one("#start", Button).disabled:
+        if self.session.busy:
+            self.say("a run is going on: STOP ALL (F9) ends it")
             return
-        options = self.query_one("#procedures", OptionList)
-        name = options.get_option_at_index(options.highlighted or 0).id
-        procedure = self.procedures[str(name)]()
+        if not self.session.open:
+            if self.session.ready.is_set():  # it failed or closed: try again
+                self._session_reported = False
+                self.say("opening the bench again …")
+                self.session.start()
+            else:
+                self.say("the bench is still opening …")
+            return
         try:
-            params = procedure.resolve(self.query_one("#params", Input).value.split())
+            procedure, params, operator = self.main(LauncherForm).resolve()
         except UserInputError as exc:
-            self._status(f"[b]cannot start:[/b] {exc}")
+            self.say(f"cannot start: {exc}", "bold red")
             return
-        self.stop_signal.clear()
-        self.query_one("#start", Button).disabled = True
-        self.query_one("#abort", Button).disabled = False
-        self._status(f"running {procedure.name} …")
-        sim = self.query_one("#sim", Checkbox).value
-        self.run_worker(lambda: self._run(procedure, params, sim), thread=True, exclusive=True,
-                        name="run")
 
-    def action_abort(self) -> None:
-        if self.bench is None:
-            return
+        def confirmed(ok: bool | None) -> None:
+            if ok:
+                self._launch(procedure, params, operator)
+            else:
+                self.say("not started")
+
+        given = ", ".join(self.main(LauncherForm).overrides()) or "defaults"
+        self.push_screen(ConfirmScreen(f"Start {procedure.name} ({given})."), confirmed)
+
+    def _launch(self, procedure: Any, params: dict[str, Any], operator: str) -> None:
+        self.stop_signal.clear()
+        self.stop_sent_at = None
+        self.last_summary = None
+        stop = self.stop_signal
+
+        def job(bench: BenchHandles, store: Store) -> None:
+            self._run_job(bench, store, procedure, params, operator, stop)
+
+        if self.session.submit(job):
+            self.say(f"running {procedure.name} — F9 stops the table at any time")
+            self.main("#start", Button).disabled = True
+        else:
+            self.say("the bench is busy or not open")
+
+    def action_stop_all(self) -> None:
+        """Stop the table first, from this thread, then abort the run."""
+        error = self.session.stop_all()
+        self.stop_sent_at = self.session.now()
+        running = self.session.busy
         self.stop_signal.set()
-        self._status("aborting: stopping the table …")
-        try:
-            self.bench.turntable.stop_all()
-        except Exception as exc:  # the run's own teardown stops it again
-            self._write_log(f"stop failed: {exc}")
+        for screen in list(self.screen_stack):
+            if isinstance(screen, AskScreen | ConfirmScreen):
+                screen.dismiss(None)
+        if error is not None:
+            self.say(f"STOP ALL: the stop command failed ({error}); the device watchdog "
+                     "stops the table within its timeout — use the hardware e-stop",
+                     "bold white on red")
+        else:
+            self.say("STOP ALL sent: table stopping" +
+                     ("; aborting the run …" if running else ""), "bold white on red")
+        self._log_lines.append("STOP ALL sent" + (f" (failed: {error})" if error else ""))
 
     def action_quit(self) -> None:
-        if self.bench is None:
-            self.exit()
-        else:
+        if self.session.busy:
             self._quit_after_run = True
-            self.action_abort()
+            self.action_stop_all()
+        else:
+            self.exit()
 
-    # --- the run (worker thread) ----------------------------------------------------------
-    def _run(self, procedure: Any, params: dict[str, Any], sim: bool) -> None:
+    def on_unmount(self) -> None:
+        """Closing the console ends a run still going and stops the table."""
+        self.stop_signal.set()
+        self.session.stop_all()
+        self.session.close()
+
+    # --- the run (session thread) -----------------------------------------------------------
+    def _run_job(self, bench: BenchHandles, store: Store, procedure: Any,
+                 params: dict[str, Any], operator: str, stop: threading.Event) -> None:
+        effects = sim_operator(bench.sim) if bench.sim is not None else None
         try:
-            with Store.open(self.config.store.path) as store, \
-                    open_bench(self.config, sim=sim, speed=self.speed) as bench:
-                self.bench = bench
-                effects = sim_operator(bench.sim) if sim else None
-                summary = execute_on(bench, procedure, params, store,
-                                     self.config.reference_field(),
-                                     ConsoleOperator(self, effects, self.stop_signal),
-                                     "console",
-                                     self._progress_from_worker, stop=self.stop_signal)
-                self.last_summary = summary
-                self.call_from_thread(self._write_log, format_summary(summary, store.path))
-                self.call_from_thread(self._status, f"{summary.run.uid}: {summary.status}")
-        except (UserInputError, DeviceUnavailable) as exc:
-            self.call_from_thread(self._status, f"cannot run: {exc}")
+            if getattr(bench.sensor, "link_lost", False):
+                bench.sensor.reconnect()
+            summary = execute_on(
+                bench, procedure, params, store, self.config.reference_field(),
+                ConsoleOperator(self, effects, stop), operator, self._progress_line,
+                stop=stop, subscribers=[self.progress, sample_tap(self.telemetry),
+                                        self.plot_feed, self._event_line])
+            self.last_summary = summary
+            verdict = f" {summary.verdict.upper()}" if summary.verdict != "none" else ""
+            style = "" if summary.status == "finished" else "bold white on red"
+            self._from_worker(self.say, f"run {summary.run.uid}: {summary.status}{verdict} "
+                              f"— {summary.outcome}", style)
+            self.selected_run = summary.run.uid
+        except Exception as exc:  # a device that did not answer, a full disk: one line
+            self._from_worker(self.say, f"cannot run: {one_line(exc)}", "bold red")
         finally:
-            self.bench = None
-            self.call_from_thread(self._run_ended)
+            self._from_worker(self._run_ended)
 
-    def _progress_from_worker(self, message: str, fraction: float | None) -> None:
+    def _from_worker(self, fn: Any, *args: Any) -> None:
+        """Queue ``fn(*args)`` for the UI thread's next tick: never blocks, so a run ending
+        while the console closes cannot wait on a UI that is gone."""
+        self._ui_calls.append((fn, args))
+
+    def _progress_line(self, message: str, fraction: float | None) -> None:
         done = "" if fraction is None else f"{100 * fraction:3.0f}% "
-        self.call_from_thread(self._write_log, f"{done}{message}")
+        self._log_lines.append(f"{done}{message}")
+
+    def _event_line(self, record: rec.Record) -> None:
+        match record:
+            case rec.Prompted(message=message):
+                self._log_lines.append(f"asked: {message}")
+            case rec.Faulted(step=step, message=message):
+                self._log_lines.append(f"FAULT in {step}: {message}")
+            case rec.MeasurementTaken(name=n, value=v, unit=u, verdict=verdict):
+                self._log_lines.append(f"{n} = {v:.4g} {u}: {verdict}")
+            case rec.RunEnded(status=status, outcome=outcome):
+                self._log_lines.append(f"run {status}: {outcome}")
 
     def _run_ended(self) -> None:
-        self.query_one("#start", Button).disabled = False
-        self.query_one("#abort", Button).disabled = True
+        self.main("#start", Button).disabled = False
+        self._refresh_history()
         if self._quit_after_run:
             self.exit()
 
-    def _write_log(self, text: str) -> None:
-        self.query_one("#log", RichLog).write(text)
+    # --- history and results ------------------------------------------------------------
+    def _refresh_history(self) -> None:
+        try:
+            runs = load_runs(Path(self.config.store.path))
+        except Exception as exc:
+            self.say(f"cannot read the store: {one_line(exc)}", "bold red")
+            return
+        self.main("#history", HistoryTable).show_runs(runs)
 
-    def _status(self, text: str) -> None:
-        self.query_one("#status", Static).update(text)
+    def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
+        uid = event.row_key.value
+        if uid is not None:
+            self.show_results(str(uid))
+
+    def show_results(self, uid: str) -> None:
+        try:
+            _, text = load_results(Path(self.config.store.path), uid)
+        except Exception as exc:
+            self.say(f"cannot show {uid}: {one_line(exc)}", "bold red")
+            return
+        self.selected_run = uid
+        self.main("#results", ResultsView).show(text)
+        self.action_pane("results-pane")
+
+    def on_key(self, event: Any) -> None:
+        """w and c act on the run shown in Results (only there: elsewhere they are text)."""
+        if self.main("#main", ContentSwitcher).current != "results-pane" or \
+                self.screen is not self.screen_stack[0]:
+            return
+        if event.key == "w":
+            self.action_write_report()
+        elif event.key == "c":
+            self.action_certificate()
+
+    def action_write_report(self) -> None:
+        if self.selected_run is None:
+            return
+        try:
+            out = write_report(Path(self.config.store.path), self.selected_run,
+                               self.report_dir)
+        except Exception as exc:
+            self.say(f"report: {one_line(exc)}", "bold red")
+            return
+        self.say(f"report written: {out}")
+
+    def action_certificate(self) -> None:
+        uid = self.selected_run
+        if uid is None:
+            return
+
+        def issue(answer: dict | None) -> None:
+            if answer:
+                self._issue_certificate(uid, answer)
+
+        self.push_screen(CertificateScreen(uid), issue)
+
+    def _issue_certificate(self, uid: str, answer: dict) -> None:
+        try:
+            from bench.app.certificate_commands import issue
+            try:
+                received = dt.date.fromisoformat(answer["received"])
+            except ValueError:
+                raise UserInputError(f"received {answer['received']!r}: write the date as "
+                                     "YYYY-MM-DD") from None
+            with Store.open(self.config.store.path) as store:
+                cert, files = issue(store, self.config, uid, customer=answer["customer"],
+                                    received=received, as_found=None, out=self.report_dir)
+        except Exception as exc:
+            self.say(f"certificate: {one_line(exc)}", "bold red")
+            return
+        self.say(f"certificate {cert.number} written: "
+                 + ", ".join(str(p) for p in files.values()))
+        self.show_results(uid)
