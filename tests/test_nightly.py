@@ -126,25 +126,46 @@ def test_json_and_report_carry_every_figure(night) -> None:
     assert CLEAN in html and "data:image/png;base64," in html
 
 
-def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios) -> None:
-    from distributed import Client, LocalCluster
+def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios, tmp_path
+                                                            ) -> None:
+    """The same 4 cases (one with PSO) through ``--scheduler`` on a LocalCluster of 2
+    worker processes: the same figures as the local pool, timings excluded."""
+    from distributed import LocalCluster
 
     out, _ = night
     pool = _cases(out)
-    specs = [CaseSpec(str(s.path), seed, str(out.parent / "dask"))
-             for s in load_dir(scenarios) for seed in (1, 2)]
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        ex.check_workers(client)
-        cluster_docs = {d["case_id"]: d for d in ex.run_dask(specs, client)}
-        workers = {d["worker"] for d in cluster_docs.values()}
-    assert sorted(cluster_docs) == sorted(pool) and len(specs) == 4
-    assert len(workers) == 2  # both workers took cases
+                      dashboard_address=None) as cluster:
+        code = main(["nightly", "--scenarios", str(scenarios), "--seeds", "2",
+                     "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "d"),
+                     "--history", str(tmp_path / "h.sqlite")])
+    assert code == 1  # the degraded case, as on the pool
+    cluster_docs = _cases(tmp_path / "d")
+    assert sorted(cluster_docs) == sorted(pool) and len(pool) == 4
+    assert len({d["worker"] for d in cluster_docs.values()}) == 2  # both workers took cases
     for cid, doc in cluster_docs.items():
         mine = {k: v["value"] for k, v in pool[cid]["figures"].items() if not is_timing(k)}
         theirs = {k: v["value"] for k, v in doc["figures"].items() if not is_timing(k)}
         assert theirs == mine, cid
     assert "pso.azimuth_deg" in cluster_docs[CLEAN]["figures"]
+
+
+def test_resume_runs_only_the_cases_a_killed_night_did_not_finish(night, scenarios,
+                                                                  tmp_path, capsys) -> None:
+    out, _ = night
+    d = tmp_path / "killed"
+    (d / "results").mkdir(parents=True)
+    shutil.copy(out / "results" / "noisy.noise-check.seed1.json", d / "results")
+    (d / "campaign.json").write_text(json.dumps(
+        {"night": "2000-02-01T02:00:00Z", "seeds": 2, "only": "noisy",
+         "scenarios": str(scenarios)}), encoding="utf-8")
+    capsys.readouterr()
+    assert main(["nightly", "--resume", str(d), "--history", str(tmp_path / "h.sqlite")]) == 1
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")]
+    assert len(lines) == 2
+    assert "noisy.noise-check.seed1" in lines[0] and "(resumed)" in lines[0]
+    assert "noisy.noise-check.seed2" in lines[1] and "(resumed)" not in lines[1]
+    assert sorted(_cases(d)) == ["noisy.noise-check.seed1", "noisy.noise-check.seed2"]
 
 
 def test_a_worker_of_another_build_is_refused() -> None:

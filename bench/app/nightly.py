@@ -108,6 +108,8 @@ def run_nightly(args: argparse.Namespace) -> int:
                              "tls://HOST:PORT")
     if out.exists() and not out.is_dir():
         raise UserInputError(f"--out {out}: exists and is not a directory")
+    with Store.open(history_path):  # an unusable history is bad input, found before the night
+        pass
     now = dt.datetime.now(dt.UTC)
     night = campaign["night"] if campaign else now.strftime("%Y-%m-%dT%H:%M:%SZ")
     specs = [CaseSpec(str(s.path), seed, str(out), args.timeout)
@@ -145,6 +147,7 @@ def _campaign(args: argparse.Namespace, out: Path, night: str, specs: list[CaseS
     todo = [s for s, cid in zip(specs, ids, strict=True) if cid not in results]
     infra: str | None = None
     client = None
+    stream: Any = None
     try:
         if args.scheduler is not None:
             client = ex.connect(args.scheduler)
@@ -158,7 +161,9 @@ def _campaign(args: argparse.Namespace, out: Path, night: str, specs: list[CaseS
             progress.case(doc)
     except ex.InfrastructureError as exc:
         infra = str(exc)
-    finally:
+    finally:  # also on Ctrl-C / SIGTERM: the pool kills its case processes
+        if stream is not None:
+            stream.close()
         progress.close()
         if client is not None:
             client.close()

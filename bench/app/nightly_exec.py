@@ -12,6 +12,7 @@ on a network you trust.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import json
 import os
@@ -57,16 +58,24 @@ def run_local(specs: Sequence[CaseSpec], workers: int) -> Iterator[dict[str, Any
     results as they finish.  A case still running ``HARD_GRACE`` after its timeout (the
     case's own watchdog stops it at a step boundary) is killed with its process group and
     reported as an error."""
-    with cf.ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(_run_in_process, spec) for spec in specs]
+    live: set[subprocess.Popen[bytes]] = set()
+    pool = cf.ThreadPoolExecutor(max_workers=workers)
+    try:
+        futures = [pool.submit(_run_in_process, spec, live) for spec in specs]
         for future in cf.as_completed(futures):
             yield future.result()
+    finally:  # Ctrl-C, SIGTERM or an error: no case process outlives the coordinator
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in list(live):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+        pool.shutdown(wait=True)
 
 
 HARD_GRACE_S = 60.0
 
 
-def _run_in_process(spec: CaseSpec) -> dict[str, Any]:
+def _run_in_process(spec: CaseSpec, live: set[subprocess.Popen[bytes]]) -> dict[str, Any]:
     cid = f"{Path(spec.scenario_path).stem}.seed{spec.seed}"
     work = Path(spec.out_dir) / "logs"
     work.mkdir(parents=True, exist_ok=True)
@@ -77,6 +86,7 @@ def _run_in_process(spec: CaseSpec) -> dict[str, Any]:
     with open(work / f"{cid}.log", "wb") as log:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
                                 start_new_session=True, cwd=REPO)
+        live.add(proc)
         try:
             code = proc.wait(timeout=spec.timeout_s + HARD_GRACE_S)
         except subprocess.TimeoutExpired:
@@ -84,6 +94,8 @@ def _run_in_process(spec: CaseSpec) -> dict[str, Any]:
             proc.wait()
             return _error_doc(spec, f"killed after {spec.timeout_s + HARD_GRACE_S:g} s "
                                     f"(timeout {spec.timeout_s:g} s)")
+        finally:
+            live.discard(proc)
     try:
         doc: dict[str, Any] = json.loads(result.read_text(encoding="utf-8"))
     except (OSError, ValueError):
