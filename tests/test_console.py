@@ -248,7 +248,8 @@ def test_a_pulled_sensor_cable_shows_link_lost_within_a_second(tmp_path: Path) -
             lost_at = bench.clock.now()  # the driver knows: from here the panel must say it
             await wait_for(pilot, lambda: "SUB   LINK LOST" in str(
                 main(app, "#status-panel").render()))
-            assert app.telemetry.snapshot().now - lost_at <= 1.0
+            seen_at = app.telemetry.snapshot().sensor_lost_since  # the poll the panel drew
+            assert seen_at is not None and seen_at - lost_at <= 1.0
             await wait_for(pilot, lambda: app.last_summary is not None)
             assert app.last_summary.status == "failed"
             assert "lost link" in app.last_summary.outcome

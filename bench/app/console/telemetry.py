@@ -36,6 +36,7 @@ class BenchState:
     table_link_lost: bool = False
     sensor_serial: str | None = None
     sensor_link_lost: bool = False
+    sensor_lost_since: float | None = None  # the first poll that found the link lost
     sensor_error: str | None = None
     link: Mapping[str, int] = field(default_factory=dict)  # the driver's counters
     link_t: float | None = None
@@ -127,6 +128,10 @@ class TelemetryPoller:
             fields.update(link=dict(self.sensor.link_stats()), link_t=self.clock.now())
         except Exception as exc:
             fields["sensor_error"] = " ".join(str(exc).split())
-        fields["sensor_link_lost"] = bool(getattr(self.sensor, "link_lost", False))
+        lost = bool(getattr(self.sensor, "link_lost", False))
+        fields["sensor_link_lost"] = lost
         fields["now"] = self.clock.now()
+        since = self.telemetry.snapshot().sensor_lost_since
+        fields["sensor_lost_since"] = (since if since is not None else fields["now"]) \
+            if lost else None
         self.telemetry.update(**fields)
