@@ -115,12 +115,16 @@ def integrity_json(status: ChainStatus) -> dict[str, Any]:
 
 
 def certificate_json(cert: StoredCertificate) -> dict[str, Any]:
-    """A certificate issued on the run: its number, when and by whom, its verdict and its
-    files with their SHA-256 (the content as issued is in ``document``)."""
+    """A certificate issued on the run: its number, when and by whom, its verdict, its
+    files with their SHA-256 (the content as issued is in ``document``), its ``state``
+    (draft, approved, replaced, withdrawn), what it ``replaces`` and its ``actions``."""
     doc = cert.document
     return {"number": cert.number, "issued_at": cert.issued_at, "issued_by": cert.issued_by,
             "verdict": overall([c["verdict"] for c in doc["as_left"]["checks"]]),
-            "files": dict(cert.files), "document": doc}
+            "files": dict(cert.files), "document": doc, "state": cert.state,
+            "replaces": cert.replaces,
+            "actions": [{"action": a.action, "t": a.t, "actor": a.actor, "reason": a.reason}
+                        for a in cert.actions]}
 
 
 def result_json(run: Run, stored: StoredResult) -> dict[str, Any]:

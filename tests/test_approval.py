@@ -347,3 +347,33 @@ def test_the_verify_result_is_the_same_without_the_keys_folders_private_parts(
         shutil.copy(lab["keys"].folder / name, public / name)
     code, out, _ = verify(approved["pdf"], lab["config"], public)
     assert code == 0, out
+
+
+def test_show_json_gives_the_certificate_state_and_actions(lab: dict[str, Any],
+                                                          approved: dict[str, Any]) -> None:
+    code, out, _ = magbench("show", lab["runs"]["as_left"], "--json", "--config",
+                            str(lab["config"]))
+    doc = json.loads(out)
+    [cert] = [c for c in doc["certificates"] if c["number"] == approved["number"]]
+    assert cert["state"] == "approved" and cert["replaces"] is None
+    assert [(a["action"], a["actor"]) for a in cert["actions"]] == [("approve", ADA)]
+    assert doc["integrity"]["state"] == "sealed" and doc["integrity"]["trusted"] is True
+
+
+def test_an_unreachable_timestamp_server_approves_nothing(lab: dict[str, Any], tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on: the connection is refused
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    number = issue_draft(lab, tmp_path)
+    monkeypatch.setenv("MAGBENCH_KEY_PASSPHRASE", ADA_PW)
+    code, _, err = magbench("certificate", "approve", number, "--approver", ADA, "--config",
+                            str(lab["config"]), "--out", str(tmp_path), "--timestamp-url",
+                            f"http://127.0.0.1:{port}/tsr")
+    assert code == 2 and "no timestamp" in err and "PAdES B-B" in err
+    with Store.open_reader(lab["store"]) as store:
+        assert store.certificate(number).state == "draft"
+    assert not list(tmp_path.glob(".*.part"))

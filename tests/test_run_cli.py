@@ -112,6 +112,10 @@ def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Pat
     assert len(load_csv(tmp_path / "rev1.csv")) == len(rows)
     show = magbench("show", run.uid, cwd=tmp_path)
     assert show.returncode == 0 and "interrupted" in show.stdout
+    with Store.open(db) as store:  # every committed record verifies: unsealed, not tampered
+        records = len(store.chain_records(run.ref))
+    assert f"records unsealed (interrupted), chain verified up to record {records}\n" in \
+        show.stdout
 
 
 @pytest.mark.parametrize("signum, code, words", [
@@ -175,3 +179,26 @@ def test_exit_codes_follow_the_status_and_the_verdict(tmp_path: Path) -> None:
     assert magbench("run", "verification", *lockstep, "--set", "calibration=R-19990101-0001",
                     cwd=tmp_path).returncode == 2
     assert magbench("run", "drilling-sim", "--lockstep", cwd=tmp_path).returncode == 2
+
+
+def test_a_run_on_a_bench_with_a_key_is_sealed_and_a_wrong_passphrase_runs_nothing(
+        tmp_path: Path) -> None:
+    from bench.keys import KeyStore
+
+    KeyStore(tmp_path / "magbench-data" / "keys").init_lab("ca-secret", "Lab", "bench-7",
+                                                          "bench-secret")
+    secret = tmp_path / "pass.txt"
+    secret.write_text("wrong-one\n")
+    refused = magbench("run", "noise-check", "--sim", "--lockstep", "--set", "samples=20",
+                       "--passphrase-file", str(secret), cwd=tmp_path)
+    assert "the bench key: wrong passphrase" in one_error_line(refused)
+    assert "no runs yet" in magbench("runs", cwd=tmp_path).stdout
+    secret.write_text("bench-secret\n")
+    out = magbench("run", "noise-check", "--sim", "--lockstep", "--set", "samples=20",
+                   "--passphrase-file", str(secret), cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    sealed = re.search(r"records: (\d+) chained, sealed by bench-7", out.stdout)
+    assert sealed, out.stdout
+    uid = re.search(r"run (R-\d{8}-\d{4})", out.stdout).group(1)
+    show = magbench("show", uid, cwd=tmp_path)
+    assert "  records chain intact, sealed by bench-7\n" in show.stdout

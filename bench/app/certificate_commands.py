@@ -116,8 +116,8 @@ def withdraw(store: Store, number: str, *, reason: str) -> StoredCertificate:
 
 
 def approve(store: Store, keys: KeyStore, number: str, approver: str, *, out: Path,
-            passphrase: Any, now: dt.datetime | None = None
-            ) -> tuple[Certificate, dict[str, Path]]:
+            passphrase: Any, now: dt.datetime | None = None,
+            timestamp_url: str | None = None) -> tuple[Certificate, dict[str, Path]]:
     """Sign the certificate as ``approver``; refused (UserInputError) unless they are a
     current approver, operated none of its runs, and every run is sealed and trusted.
     ``passphrase()`` is asked only once everything else has been checked."""
@@ -142,9 +142,16 @@ def approve(store: Store, keys: KeyStore, number: str, approver: str, *, out: Pa
     approved = dataclasses.replace(cert, approval=Approval(person.name, person.role,
                                                            at.isoformat()))
     pdf, dcc = certificate_files(approved, runs)
-    signed = sign_pdf(pdf, signer, keys.ca_certificate(),
-                      reason=f"Approval of calibration certificate {number}",
-                      location=cert.laboratory.site or cert.laboratory.name)
+    try:
+        signed = sign_pdf(pdf, signer, keys.ca_certificate(),
+                          reason=f"Approval of calibration certificate {number}",
+                          location=cert.laboratory.site or cert.laboratory.name,
+                          timestamp_url=timestamp_url)
+    except Exception as exc:  # a TSA not reachable or refusing: nothing is written
+        if timestamp_url is None:
+            raise
+        raise UserInputError(f"--timestamp-url {timestamp_url}: no timestamp ({exc}); "
+                             "approve without it for PAdES B-B") from None
     files = {f"{number}.pdf": signed, f"{number}.dcc.xml": dcc}
     parts = _write_parts(out, files)
     try:
@@ -295,9 +302,11 @@ def cmd_approve(args: argparse.Namespace) -> int:
         cert, paths = approve(
             store, keys, args.number, args.approver, out=args.out,
             passphrase=lambda: read_passphrase(args.passphrase_file, KEY_ENV,
-                                               f"Passphrase of {args.approver}'s key: "))
+                                               f"Passphrase of {args.approver}'s key: "),
+            timestamp_url=args.timestamp_url)
+    level = "B-T" if args.timestamp_url else "B-B"
     print(f"certificate {cert.number} approved by {cert.approval.name} "
-          f"({cert.approval.role}) at {cert.approval.approved_at}; signed (PAdES B-B)")
+          f"({cert.approval.role}) at {cert.approval.approved_at}; signed (PAdES {level})")
     _print_files(paths)
     return 0
 

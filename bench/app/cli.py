@@ -383,6 +383,9 @@ def add_certificate_parsers(cert_sub: Any) -> None:
                                 "MAGBENCH_KEY_PASSPHRASE; default: a prompt)")
     approve_p.add_argument("--keys", type=Path, metavar="DIR",
                            help="the keys folder (default: keys/ beside the store)")
+    approve_p.add_argument("--timestamp-url", metavar="URL",
+                           help="an RFC 3161 time-stamping authority: PAdES B-T instead of "
+                                "B-B (docs/integrity.md)")
     approve_p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
                            help="folder for the signed PDF and its DCC (default: the current "
                                 "folder; a draft there of the same name is replaced)")

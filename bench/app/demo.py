@@ -3,8 +3,10 @@
 The simulated bench starts in-process (real Modbus TCP on loopback, a real pty); the
 paper's azimuth sweep with magnet moves, the full-attitude multi-position calibration and
 the verification pass run on it through the real drivers; everything goes to the store
-under ``./magbench-data/``.  ``--offline`` keeps the earlier in-memory comparison of the
-methods on generated data.
+under ``./magbench-data/``.  The runs are sealed with a demo bench key, and the certificate
+is approved by a demo approver (not the demo's operator) and verified, with demo keys whose
+passphrase is fixed and printed: ``DEMO_PASSPHRASE`` protects nothing.  ``--offline`` keeps
+the earlier in-memory comparison of the methods on generated data.
 """
 
 from __future__ import annotations
@@ -13,20 +15,29 @@ import datetime as dt
 import io
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bench.app.runner import ProgressPrinter, execute_on
 from bench.app.session import open_bench, sim_operator
 from bench.calibration.evaluation import parameter_errors
 from bench.config import BenchConfig, ReferenceConfig, StoreConfig
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, model_field
+from bench.keys import KeyStore
 from bench.store import Store
 from procedures import get_procedure
 from reports.comparison import compare, format_table, noise_floor, uncalibrated_row
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 
+if TYPE_CHECKING:
+    from bench.app.certificate_verify import Verification
+
 METHODS = ("pso", "so", "iso", "lm", "auto")
 DEMO_SPEED = 50.0
 DATA_DIR = Path("magbench-data")
+DEMO_PASSPHRASE = "magbench-demo"  # printed by the demo: these keys are for showing only
+DEMO_APPROVER, DEMO_ROLE = "Demo Approver", "Technical manager (demo)"
+DEMO_OPERATOR = "demo"
+DEMO_MARK = "DEMO-KEYS.txt"  # in a keys folder the demo made (and may use again)
 
 
 # The demo's room has been surveyed: its field (the simulated Earth's, WMM2025 at the lab)
@@ -56,6 +67,8 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
             ("verification", {"calibration": "none", "samples_per_station": 5}),  # as found
             ("multi-position", {}), ("verification", {})]
     rows, written = [], []
+    keys = demo_keys(data_dir)
+    sealer = keys.bench_signer(DEMO_PASSPHRASE)
     with Store.open(config.store.path) as store, open_bench(config, sim=True,
                                                            speed=speed) as bench:
         operator = sim_operator(bench.sim)
@@ -63,7 +76,7 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
             procedure = get_procedure(name)
             params = procedure.resolve([f"{k}={v}" for k, v in overrides.items()])
             summary = execute_on(bench, procedure, params, store, reference, operator,
-                                 "demo", progress)
+                                 DEMO_OPERATOR, progress, sealer=sealer)
             rows.append((name, summary))
             if store.get_run(summary.run.uid).sample_count:
                 csv = data_dir / f"{summary.run.uid}.csv"
@@ -71,7 +84,8 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
                 written.append(csv)
         truth_K, truth_b = bench.sim.physics.errors.K, bench.sim.physics.errors.b
         lab = _lab_result(store, rows)
-        written += _documents(store, config, data_dir, rows)
+        documents, verification = _documents(store, config, keys, data_dir, rows)
+        written += documents
     lines = [f"magbench demo on the simulated bench (speed ×{speed:g}), reference field "
              f"{reference.total_uT:.3f} µT, dip {reference.dip_deg:.2f}° ({reference.source})",
              "", f"{'procedure':15} {'run':16} {'status':9} result"]
@@ -97,6 +111,16 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
             lines.append(f"  {method:5} |B| rms {r['field_error_rms_uT']:7.3f} µT   heading "
                          f"{r.get('heading_vs_encoder_rms_deg', float('nan')):7.3f}° rms   "
                          f"{'identified' if r['identifiable'] else 'not identifiable'}")
+    if verification is not None:
+        lines.append("")
+        lines.append(f"demo keys in {keys.folder} (passphrase {DEMO_PASSPHRASE!r}, for the "
+                     f"demo only); the runs are sealed by the demo bench, the certificate "
+                     f"approved by {DEMO_APPROVER!r} (the operator was {DEMO_OPERATOR!r})")
+        lines.append(f"magbench certificate verify {verification.file}"
+                     + ("" if keys.folder == data_dir / "keys" else f" --keys {keys.folder}")
+                     + ":")
+        lines += [f"  {state:7} {text}" for state, text in verification.checks]
+        lines.append(f"  {verification.summary()}")
     lines.append("")
     lines.append("wrote:")
     lines.append(f"  {config.store.path} (the store: runs, samples, results, checks, audit)")
@@ -124,10 +148,28 @@ def _headline(name: str, summary) -> str:
     return text
 
 
-def _documents(store: Store, config: BenchConfig, data_dir: Path, rows) -> list[Path]:
-    """The sweep's run report and, if the last verification passed its run, the
-    certificate of the calibration (with its DCC and coefficient files)."""
-    from bench.app.certificate_commands import issue
+def demo_keys(data_dir: Path) -> KeyStore:
+    """The demo's lab CA, bench key and approver: in ``keys/`` beside the store, unless a
+    real keys folder is there already (then ``demo-keys/``)."""
+    folder = data_dir / "keys"
+    if folder.exists() and not (folder / DEMO_MARK).exists():
+        folder = data_dir / "demo-keys"
+    keys = KeyStore(folder)
+    keys.init_lab(DEMO_PASSPHRASE, "magbench demo laboratory", "demo-bench")
+    (folder / DEMO_MARK).write_text(
+        "Made by `magbench demo`: every key here has the passphrase "
+        f"{DEMO_PASSPHRASE!r}. Do not use these keys for real certificates.\n")
+    if not any(a.name == DEMO_APPROVER and not a.revoked for a in keys.approvers()):
+        keys.add_approver(DEMO_APPROVER, DEMO_ROLE, DEMO_PASSPHRASE, DEMO_PASSPHRASE)
+    return keys
+
+
+def _documents(store: Store, config: BenchConfig, keys: KeyStore, data_dir: Path, rows
+               ) -> tuple[list[Path], Verification | None]:
+    """The sweep's run report and, if the last verification finished, the certificate of
+    the calibration (with its DCC and coefficient files), approved and verified."""
+    from bench.app.certificate_commands import approve, issue
+    from bench.app.certificate_verify import verify_certificate
     from bench.app.report_commands import write_text_atomic
     from reports.html_report import render_run_report
 
@@ -143,11 +185,16 @@ def _documents(store: Store, config: BenchConfig, data_dir: Path, rows) -> list[
     if as_left.status == "finished":
         folder = data_dir / "certificates"
         folder.mkdir(exist_ok=True)
-        _, paths = issue(store, config, as_left.run.uid, customer="Demo Drilling Ltd",
-                         received=dt.date.fromisoformat(store.get_run(
-                             as_left.run.uid).started_at[:10]), as_found=None, out=folder)
+        cert, paths = issue(store, config, as_left.run.uid, customer="Demo Drilling Ltd",
+                            received=dt.date.fromisoformat(store.get_run(
+                                as_left.run.uid).started_at[:10]), as_found=None,
+                            out=folder, trust=keys.trust_at)
+        _, approved = approve(store, keys, cert.number, DEMO_APPROVER, out=folder,
+                              passphrase=lambda: DEMO_PASSPHRASE)
+        paths.update(approved)
         written += paths.values()
-    return written
+        return written, verify_certificate(paths[f"{cert.number}.pdf"], keys, store)
+    return written, None
 
 
 def _lab_result(store: Store, rows):
