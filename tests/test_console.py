@@ -6,6 +6,7 @@ hang into a failure), never on sleeps; times compared are the bench clock's."""
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,6 +15,7 @@ from typing import Any
 import pytest
 from textual.widgets import Button, Input
 
+from bench import records as rec
 from bench.app.console.app import MagbenchConsole
 from bench.app.console.operator import AskScreen, CertificateScreen, ConfirmScreen
 from bench.app.console.telemetry import POLL_S
@@ -145,6 +147,26 @@ def test_the_form_refuses_a_bad_value_and_a_missing_operator_before_anything_mov
     scenario(run)
 
 
+class HoldAt:
+    """A run-record subscriber that holds the acquisition's thread once ``n`` samples of
+    ``segment`` were handed on: in lock-step the bench's time stands still there (mid-
+    revolution) until ``release``, whatever the machine's load."""
+
+    def __init__(self, segment: str = "rev 1", n: int = 40) -> None:
+        self.segment, self.n, self.seen = segment, n, 0
+        self.reached, self.released = threading.Event(), threading.Event()
+
+    def __call__(self, record: Any) -> None:
+        if isinstance(record, rec.SampleBatch) and not self.reached.is_set():
+            self.seen += sum(s.segment == self.segment for s in record.samples)
+            if self.seen >= self.n:
+                self.reached.set()
+                self.released.wait(60)
+
+    def release(self) -> None:
+        self.released.set()
+
+
 async def stop_all_mid_revolution(tmp_path: Path, pilot: Any, app: MagbenchConsole,
                                   before: Callable[[], Any]) -> float:
     """Start a sweep, wait until the table turns with samples coming, run ``before`` (set
@@ -161,17 +183,24 @@ async def stop_all_mid_revolution(tmp_path: Path, pilot: Any, app: MagbenchConso
     app.telemetry.update = logged  # type: ignore[method-assign]
     await start_sweep(pilot, app, **FAST_SWEEP)
     await answer(pilot, app)  # the magnet is placed: the revolution starts
-    await wait_for(pilot, lambda: mid_revolution(app))
+    hold = app.subscribers[0]
+    await wait_for(pilot, hold.reached.is_set)
+    assert mid_revolution(app)
     sim = app.session.bench.sim
     await before()
     await pilot.press("f9")
+    hold.release()
     sent = app.stop_sent_at
     assert sent is not None
     said = str(main(app, "#message").render())
     assert "STOP ALL sent" in said or "aborted" in said, said  # the screen says so at once
     await wait_for(pilot, lambda: app.last_summary is not None)
-    snap = sim.motion.snapshot()
-    assert snap.outer.rate_deg_s == 0.0 and not snap.outer.moving and not snap.inner.moving
+
+    def at_rest() -> bool:  # read from the simulator itself
+        snap = sim.motion.snapshot()
+        return snap.outer.rate_deg_s == 0.0 and not snap.outer.moving and \
+            not snap.inner.moving
+    await wait_for(pilot, at_rest)
     assert app.last_summary.status == "aborted"
     assert "operator abort" in app.last_summary.outcome
     await wait_for(pilot, lambda: "aborted" in str(main(app, "#message").render()))
@@ -184,7 +213,7 @@ async def stop_all_mid_revolution(tmp_path: Path, pilot: Any, app: MagbenchConso
 def test_stop_all_from_a_text_field_stops_the_table_and_aborts_the_run(tmp_path: Path
                                                                         ) -> None:
     async def run() -> None:
-        app = make_app(tmp_path)
+        app = make_app(tmp_path, subscribers=[HoldAt()])
         async with app.run_test(size=(80, 24)) as pilot:
             async def focus_text() -> None:
                 field = main(app, "#param-seed", Input)
@@ -202,7 +231,7 @@ def test_stop_all_from_a_text_field_stops_the_table_and_aborts_the_run(tmp_path:
 def test_stop_all_with_a_dialog_open_stops_the_table_and_aborts_the_run(tmp_path: Path
                                                                          ) -> None:
     async def run() -> None:
-        app = make_app(tmp_path)
+        app = make_app(tmp_path, subscribers=[HoldAt()])
         async with app.run_test(size=(80, 24)) as pilot:
             async def open_dialog() -> None:
                 app.push_screen(CertificateScreen("R-test"))
@@ -237,13 +266,15 @@ def test_stop_all_while_a_question_is_open_closes_it_and_aborts(tmp_path: Path) 
 
 def test_a_pulled_sensor_cable_shows_link_lost_within_a_second(tmp_path: Path) -> None:
     async def run() -> None:
-        app = make_app(tmp_path)
+        hold = HoldAt()
+        app = make_app(tmp_path, subscribers=[hold])
         async with app.run_test(size=(80, 24)) as pilot:
             await start_sweep(pilot, app, **FAST_SWEEP)
             await answer(pilot, app)
-            await wait_for(pilot, lambda: mid_revolution(app))
+            await wait_for(pilot, hold.reached.is_set)
             bench = app.session.bench
             bench.sim.sensor.unplug()
+            hold.release()
             await wait_for(pilot, lambda: bench.sensor.link_lost)
             lost_at = bench.clock.now()  # the driver knows: from here the panel must say it
             await wait_for(pilot, lambda: "SUB   LINK LOST" in str(

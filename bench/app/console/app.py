@@ -18,6 +18,7 @@ import datetime as dt
 import signal
 import threading
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -82,13 +83,15 @@ class MagbenchConsole(App):
         Binding("f2", "pane('run-pane')", "Run", key_display="F2"),
         Binding("f3", "pane('history-pane')", "History", key_display="F3"),
         Binding("f4", "pane('results-pane')", "Results", key_display="F4"),
-        Binding("ctrl+q", "quit", "Quit", priority=True, key_display="^q"),
     ]
 
     def __init__(self, config: BenchConfig | None = None, sim: bool = True,
                  speed: float = SIM_SPEED, lockstep: bool = False,
-                 autostart: bool = True, report_dir: Path | None = None) -> None:
+                 autostart: bool = True, report_dir: Path | None = None,
+                 subscribers: Sequence[rec.Subscriber] = ()) -> None:
+        """``subscribers`` get every run's records too (a test holds a run at a point)."""
         super().__init__()
+        self.subscribers = list(subscribers)
         self.config = config or BenchConfig()
         self.procedures = registry()
         self.telemetry = Telemetry()
@@ -130,6 +133,8 @@ class MagbenchConsole(App):
         yield Footer()
 
     def on_mount(self) -> None:
+        for button in self.main("#controls").query(Button):
+            button.can_focus = False  # F5 and F9 are the keys; Tab stays in the form
         if self.autostart:
             self.session.start()
         self.set_interval(TICK_S, self._tick)
@@ -291,7 +296,8 @@ class MagbenchConsole(App):
                 bench, procedure, params, store, self.config.reference_field(),
                 ConsoleOperator(self, effects, stop), operator, self._progress_line,
                 stop=stop, subscribers=[self.progress, sample_tap(self.telemetry),
-                                        self.plot_feed, self._event_line])
+                                        self.plot_feed, self._event_line,
+                                        *self.subscribers])
             self.last_summary = summary
             verdict = f" {summary.verdict.upper()}" if summary.verdict != "none" else ""
             style = "" if summary.status == "finished" else "bold white on red"

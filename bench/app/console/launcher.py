@@ -47,10 +47,13 @@ class LauncherForm(Vertical):
 
     DEFAULT_CSS = """
     LauncherForm { width: 40; height: 1fr; }
-    LauncherForm #procedures { height: 6; }
+    LauncherForm #procedures { height: 5; border: none; padding: 0; }
+    LauncherForm #procedures:focus { border: none; background-tint: $accent 20%; }
     LauncherForm .row { height: 1; }
     LauncherForm .row Label { width: 17; }
-    LauncherForm Input { height: 1; border: none; padding: 0; width: 1fr; }
+    LauncherForm Input, LauncherForm Input:focus { height: 1; border: none; padding: 0;
+                                                   width: 1fr; }
+    LauncherForm Input:focus { background: $accent 40%; }
     LauncherForm Input.-invalid { background: $error 30%; }
     LauncherForm #fields { height: 1fr; }
     LauncherForm #field-help { height: 3; color: $text-muted; }
@@ -67,7 +70,7 @@ class LauncherForm(Vertical):
         with Horizontal(classes="row"):
             yield Label("operator")
             yield Input(placeholder="your name", id="operator")
-        yield VerticalScroll(id="fields")
+        yield VerticalScroll(id="fields", can_focus=False)  # Tab goes field to field
         yield Static("", id="field-help", markup=False)
 
     def on_mount(self) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 from rich.text import Text
 from textual.app import App, ComposeResult
+from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import Button, Footer, Input, Label, Static
@@ -56,6 +57,9 @@ class AskScreen(ModalScreen[str]):
                 yield Button("Abort run", id="abort", variant="error")
         yield Footer()
 
+    def on_mount(self) -> None:
+        self.query_one("#answer-0", Button).focus()  # Enter answers, it never aborts
+
     def on_button_pressed(self, event: Button.Pressed) -> None:
         if event.button.id == "abort":
             self.dismiss(ABORT)
@@ -67,6 +71,7 @@ class ConfirmScreen(ModalScreen[bool]):
     """The confirmation before the first motion; Cancel has the focus."""
 
     DEFAULT_CSS = _DIALOG_CSS.format(name="ConfirmScreen")
+    BINDINGS = [Binding("escape", "cancel", "Cancel")]
 
     def __init__(self, what: str) -> None:
         super().__init__()
@@ -83,6 +88,9 @@ class ConfirmScreen(ModalScreen[bool]):
     def on_mount(self) -> None:
         self.query_one("#cancel", Button).focus()
 
+    def action_cancel(self) -> None:
+        self.dismiss(False)
+
     def on_button_pressed(self, event: Button.Pressed) -> None:
         self.dismiss(event.button.id == "confirm")
 
@@ -94,6 +102,7 @@ class CertificateScreen(ModalScreen[dict | None]):
     CertificateScreen Input { width: 1fr; }
     CertificateScreen Label { width: 18; }
     """
+    BINDINGS = [Binding("escape", "cancel", "Cancel")]
 
     def __init__(self, uid: str) -> None:
         super().__init__()
@@ -112,6 +121,9 @@ class CertificateScreen(ModalScreen[dict | None]):
                 yield Button("Cancel", id="cancel")
                 yield Button("Issue", id="issue", variant="primary")
         yield Footer()
+
+    def action_cancel(self) -> None:
+        self.dismiss(None)
 
     def on_button_pressed(self, event: Button.Pressed) -> None:
         if event.button.id != "issue":

@@ -78,28 +78,29 @@ def render_state(s: BenchState, now: float) -> Text:
     elif s.link_t is None:
         line.append("not connected ", style="dim")
     else:
-        line.append("link ok ", style=OK)
+        line.append("ok ", style=OK)
     line.append(f"SN {s.sensor_serial or '?'} ")
-    rate = "--" if s.frame_rate_hz is None else f"{s.frame_rate_hz:5.1f}"
-    line.append(f"{rate} fr/s ")
+    head = len(line)
+    rate = "--" if s.frame_rate_hz is None else f"{s.frame_rate_hz:.1f}"
+    line.append(f"{rate}Hz ")
     sample = s.sample
     if sample is not None:
-        line.append(f"G {_vec(sample.g_ms2, '+.2f')} B {_vec(sample.m_uT, '+.1f')}µT")
-        if sample.temp_c is not None:
-            line.append(f" {sample.temp_c:.1f}°C")
-    _pad_age(line, sample_age, sample_stale, out, dim_from=6 + len(f"SN {s.sensor_serial}"))
+        line.append(f"G {_vec(sample.g_ms2, '+.2f')} B {_vec(sample.m_uT, '+.1f')}")
+    _pad_age(line, sample_age, sample_stale, out, dim_from=head)
     link_age, link_stale = _age(s.link_t, now)
     line = Text("  ")
     if sample is not None:
         b = sum(x * x for x in sample.m_uT) ** 0.5
-        line.append(f"|B| {b:6.2f} µT  ")
+        line.append(f"|B| {b:6.2f}µT ", style="dim" if sample_stale else "")
+        if sample.temp_c is not None:
+            line.append(f"{sample.temp_c:5.1f}°C ", style="dim" if sample_stale else "")
     n = s.link
     if n:
         lost = n.get("frames_lost", 0)
         line.append(f"lost {lost} ", style=WARN if lost else "")
         rejected = {k: n.get(f"rejected_{k}", 0) for k in ("crc", "range", "time", "seq")}
         rejected["dup"] = n.get("duplicates", 0)
-        line.append("rejected " + " ".join(f"{k} {v}" for k, v in rejected.items()),
+        line.append("rej " + " ".join(f"{k} {v}" for k, v in rejected.items()),
                     style=WARN if any(rejected.values()) else "")
     _pad_age(line, link_age, link_stale, out)
     return out

@@ -63,13 +63,16 @@ class Telemetry:
             self._state = replace(self._state, **fields)
 
     def on_samples(self, samples: tuple[Sample, ...], t: float) -> None:
-        """The latest sample and the frame rate over the last ``RATE_WINDOW_S``."""
+        """The latest sample and the frame rate over the last ``RATE_WINDOW_S`` of the
+        sub's own clock (its output rate, whatever the simulation's speed)."""
         if not samples:
             return
         with self._lock:
             arrivals = self._arrivals
-            arrivals.extend(s.host_time_s for s in samples)
-            while arrivals and arrivals[0] < t - RATE_WINDOW_S:
+            if arrivals and samples[0].device_time_s < arrivals[-1]:
+                arrivals.clear()  # the sub's clock went back: it reset
+            arrivals.extend(s.device_time_s for s in samples)
+            while arrivals and arrivals[0] < arrivals[-1] - RATE_WINDOW_S:
                 arrivals.popleft()
             span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else 0.0
             rate = (len(arrivals) - 1) / span if span > 0 else None
