@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -56,14 +57,29 @@ COVERED_COLUMNS: dict[str, tuple[str, str]] = {
 WHOLLY_CHAINED = ("samples", "events", "results", "measurements")
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
 def content_digest(rows: Iterable[tuple[str, Sequence[Any]]]) -> str:
-    """SHA-256 of rows given as (covered name, the row's values in COVERED_COLUMNS order)."""
-    h = hashlib.sha256()
-    for name, row in rows:
-        h.update(json.dumps([name, *row], separators=(",", ":"), ensure_ascii=False,
-                            allow_nan=False).encode())
-        h.update(b"\n")
-    return h.hexdigest()
+    """SHA-256 of rows given as (covered name, the row's values in COVERED_COLUMNS order):
+    of the compact JSON array ``[[name, value, ...], ...]`` (one encoder call: the C
+    encoder does the work), BLOBs as hex and infinities as text (no record holds either
+    today, but an edited cell may)."""
+    table = [[name, *row] for name, row in rows]
+    try:
+        text = _JSON.encode(table)
+    except (ValueError, TypeError):  # the slow path only for such a cell
+        text = _JSON.encode([[v if i == 0 else _plain(v) for i, v in enumerate(r)]
+                             for r in table])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, bytes):
+        return value.hex()
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    return value
 
 
 def record_digest(previous: str, n: int, content: str) -> str:

@@ -370,7 +370,7 @@ class Store:
                                "BETWEEN ? AND ? ORDER BY id", (run_id, first, last))
             cur.row_factory = None
             for row in cur:
-                yield name, tuple(_hex_blob(v) for v in row)
+                yield name, row
 
     def chain_records(self, run: RunKey) -> list[ChainRecord]:
         """The run's chain as stored, in order (empty before schema v4)."""
@@ -1126,16 +1126,6 @@ def _json_or_null(value: Any) -> str | None:
 
 def _load(text: str | None) -> Any:
     return None if text is None else json.loads(text)
-
-
-def _hex_blob(value: Any) -> Any:
-    """A row's values as JSON holds them: BLOBs as hex and infinities as text (no record
-    of a run has either today, but an edited cell may)."""
-    if isinstance(value, bytes):
-        return value.hex()
-    if isinstance(value, float) and not math.isfinite(value):
-        return repr(value)
-    return value
 
 
 def _float_or_none(value: float | None) -> float | None:

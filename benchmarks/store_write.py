@@ -10,7 +10,9 @@
 3. Paced: 1000 rows/s for 3 s from a thread, as a fast sensor would; a second connection
    polls the row count, giving how long after add() a row is visible to other readers (the
    most a crash could lose).
-4. Read back: samples() and export_csv() of the whole sustained run.
+4. Read back: samples() and export_csv() of the whole sustained run, and the check of its
+   digest chain and seal (``bench.chain.verify_run``, what ``show`` and ``certificate
+   verify`` pay per run).
 
 The store goes in a temporary folder unless ``--dir`` names one (use the bench PC's disk:
 the figures depend on it).
@@ -27,8 +29,12 @@ import threading
 import time
 from pathlib import Path
 
+from targets import target  # benchmarks/targets.py, beside this script
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.chain import verify_run  # noqa: E402
+from bench.keys import KeyStore  # noqa: E402
 from bench.ports import Sample  # noqa: E402
 from bench.store import Store  # noqa: E402
 
@@ -70,7 +76,17 @@ def sustained(store: Store, n: int) -> None:
           f"{percentile(add_s, 0.99) * 1e6:.1f} µs, max {ms(max(add_s))}")
     print(f"  commits: {s.commits}, {s.rows_committed / s.commits:.0f} rows each, mean "
           f"{ms(s.total_commit_s / s.commits)}, max {ms(s.max_commit_s)}")
-    store.finish_run(run, "finished", "benchmark")
+    keys = KeyStore(store.path.parent / "keys")
+    keys.init_lab("benchmark-ca", "Benchmark lab", "bench-1", "benchmark-bench")
+    store.finish_run(run, "finished", "benchmark", sealer=keys.bench_signer("benchmark-bench"))
+    t0, c0 = time.perf_counter(), time.process_time()  # the writer thread is idle by now
+    status = verify_run(store, run, keys.trust_at)
+    checked, cpu = time.perf_counter() - t0, time.process_time() - c0
+    assert status.ok, status.describe()
+    print(f"chain: {status.records} records ({s.commits} sample batches), verified in "
+          f"{checked:.2f} s ({cpu:.2f} s CPU) = {n / cpu:,.0f} rows per CPU second "
+          f"({status.describe()})")
+    target("chain_verify_rows_per_cpu_s", round(n / cpu), ">=", 50_000)
     t0 = time.perf_counter()
     samples = store.samples(run)
     read = time.perf_counter() - t0
