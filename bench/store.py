@@ -798,8 +798,11 @@ class Store:
                 if old is not None:
                     self._add_action(conn, old, "amend", reason, {"replaced_by": number})
         except sqlite3.IntegrityError as exc:
-            if "certificates" in str(exc) or "UNIQUE" in str(exc):
+            if "certificates." in str(exc):  # the number (or its sequence) is taken
                 raise CertificateNumberTaken(number) from None
+            if "certificate_actions." in str(exc):
+                raise UserInputError(f"certificate {replaces} was amended meanwhile (by "
+                                     "another process); nothing was issued") from None
             raise
         return self.certificate(number)
 
@@ -808,9 +811,13 @@ class Store:
                                actor: str | None = None) -> StoredCertificate:
         """Record an approval (with the signed files) or a withdrawal of a certificate."""
         cert = self.certificate(number)
-        with self._tx() as conn:
-            self._add_action(conn, cert, action, reason, data, actor)
-            self._add_files(conn, cert.id, files or {})
+        try:
+            with self._tx() as conn:
+                self._add_action(conn, cert, action, reason, data, actor)
+                self._add_files(conn, cert.id, files or {})
+        except sqlite3.IntegrityError:  # the same action by another process meanwhile
+            raise UserInputError(f"certificate {number}: {action} was recorded meanwhile "
+                                 "by another process; nothing was changed") from None
         return self.certificate(number)
 
     def _add_action(self, conn: sqlite3.Connection, cert: StoredCertificate, action: str,

@@ -203,9 +203,9 @@ V4 = Migration(4, "tamper evidence: the runs' digest chains and seals; approvals
         t TEXT NOT NULL,
         actor TEXT NOT NULL,
         reason TEXT,
-        data TEXT                              -- JSON or NULL
+        data TEXT,                             -- JSON or NULL
+        UNIQUE (certificate_id, action)        -- each happens to a certificate once
     )""",
-    "CREATE INDEX certificate_actions_cert ON certificate_actions(certificate_id)",
     """CREATE TABLE trends (
         id INTEGER PRIMARY KEY,
         night TEXT NOT NULL,                   -- the campaign's start, UTC ISO 8601

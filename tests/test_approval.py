@@ -20,14 +20,12 @@ import pytest
 from pypdf import PdfReader
 
 from bench.app import cli
-from bench.app.runner import execute_on
-from bench.app.session import open_bench, sim_operator
 from bench.config import load_config
+from bench.errors import UserInputError
 from bench.keys import KeyStore
 from bench.store import Store
-from procedures import get_procedure
 from reports.pdf_signature import sign_pdf
-from tests.test_certificate import write_config
+from tests.test_certificate import lab_runs, write_config
 from tests.test_chain import recompute_chain, tamper
 
 CA_PW, BENCH_PW, ADA_PW, TESTER_PW = "ca-secret", "bench-secret", "ada-secret", "t-secret"
@@ -61,20 +59,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     keys.init_lab(CA_PW, "Test calibration lab", "bench-1", BENCH_PW)
     keys.add_approver(ADA, "Technical manager", CA_PW, ADA_PW)
     keys.add_approver("tester", "Technician", CA_PW, TESTER_PW)  # also the runs' operator
-    sealer = keys.bench_signer(BENCH_PW)
-    runs = {}
-    with Store.open(config.store.path) as store, \
-            open_bench(config, sim=True, lockstep=True) as bench:
-        for name, procedure, sets in [
-                ("as_found", "verification", ["calibration=none", "samples_per_station=5"]),
-                ("calibration", "multi-position", []),
-                ("as_left", "verification", [])]:
-            proc = get_procedure(procedure)
-            summary = execute_on(bench, proc, proc.resolve(sets), store,
-                                 config.reference_field(), sim_operator(bench.sim), "tester",
-                                 lambda m, f: None, sealer=sealer)
-            assert summary.status == "finished", summary.outcome
-            runs[name] = summary.run.uid
+    runs = lab_runs(config_path, keys.bench_signer(BENCH_PW))
     yield {"folder": folder, "config": config_path, "keys": keys, "runs": runs,
            "store": Path(config.store.path)}
 
@@ -377,3 +362,19 @@ def test_an_unreachable_timestamp_server_approves_nothing(lab: dict[str, Any], t
     with Store.open_reader(lab["store"]) as store:
         assert store.certificate(number).state == "draft"
     assert not list(tmp_path.glob(".*.part"))
+
+
+def test_an_action_happens_to_a_certificate_once_even_between_processes(tmp_path: Path
+                                                                        ) -> None:
+    from tests.test_store import new_run
+
+    with Store.open(tmp_path / "s.sqlite") as store:
+        ref = new_run(store)
+        store.add_certificate("TCL-2026-0001", ref, {"number": "TCL-2026-0001"}, {})
+        store.add_certificate_action("TCL-2026-0001", "approve", data={"approver": "a"})
+        with Store.open(tmp_path / "s.sqlite") as other, \
+                pytest.raises(UserInputError, match="approve was recorded meanwhile"):
+            other.add_certificate_action("TCL-2026-0001", "approve", data={"approver": "b"})
+        cert = store.certificate("TCL-2026-0001")
+        assert [a.data for a in cert.actions] == [{"approver": "a"}]
+        assert cert.state == "approved"

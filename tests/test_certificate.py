@@ -49,6 +49,12 @@ def write_config(folder: Path) -> Path:
 def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     folder = tmp_path_factory.mktemp("lab")
     config_path = write_config(folder)
+    yield {"folder": folder, "config": config_path, "runs": lab_runs(config_path)}
+
+
+def lab_runs(config_path: Path, sealer: Any = None) -> dict[str, str]:
+    """As found, calibration, as left on the simulated bench in lock-step (operator
+    ``tester``), sealed by ``sealer`` if given; their uids by name."""
     config = load_config(config_path)
     runs = {}
     with Store.open(config.store.path) as store, \
@@ -60,10 +66,10 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             proc = get_procedure(procedure)
             summary = execute_on(bench, proc, proc.resolve(sets), store,
                                  config.reference_field(), sim_operator(bench.sim), "tester",
-                                 lambda m, f: None)
+                                 lambda m, f: None, sealer=sealer)
             assert summary.status == "finished", summary.outcome
             runs[name] = summary.run.uid
-    yield {"folder": folder, "config": config_path, "runs": runs}
+    return runs
 
 
 def issue(lab: dict[str, Any], capsys: Any, run: str, out: Path, *extra: str

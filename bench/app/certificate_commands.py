@@ -19,7 +19,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bench.app.key_commands import KEY_ENV, keys_folder, lab_trust, read_passphrase
+from bench.app.key_commands import KEY_ENV, lab_keys, lab_trust, read_passphrase
 from bench.certificate_model import Approval, Certificate, Integrity
 from bench.certificates import build_certificate, certificate_runs, run_integrity, today
 from bench.chain import Trust
@@ -294,10 +294,7 @@ def cmd_issue(args: argparse.Namespace) -> int:
 
 def cmd_approve(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    keys = KeyStore(keys_folder(args, config))
-    if not keys.has_ca:
-        raise UserInputError(f"no lab CA in {keys.folder}: approvers need the lab's keys "
-                             "(`magbench keys init`, docs/keys.md), or give --keys DIR")
+    keys = lab_keys(args, config, "approvers need the lab's keys (`magbench keys init`)")
     with Store.open(config.store.path) as store:
         cert, paths = approve(
             store, keys, args.number, args.approver, out=args.out,

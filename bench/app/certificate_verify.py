@@ -24,7 +24,7 @@ from typing import Any
 from pypdf import PdfReader
 
 from bench.app.certificate_commands import APPROVED, integrity_name, replaced_by
-from bench.app.key_commands import keys_folder
+from bench.app.key_commands import lab_keys
 from bench.certificate_model import INTEGRITY_SCHEMA_VERSION
 from bench.chain import verify_run
 from bench.config import load_config
@@ -201,10 +201,7 @@ def _check_run(result: Verification, store: Store, run: dict[str, Any],
 
 def cmd_verify(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    keys = KeyStore(keys_folder(args, config))
-    if not keys.has_ca:
-        raise UserInputError(f"no lab CA certificate in {keys.folder}: give --keys DIR, the "
-                             "folder with the lab's ca.cert.pem and ca.crl.pem")
+    keys = lab_keys(args, config, "verify needs the lab's ca.cert.pem and ca.crl.pem")
     read_pdf(args.pdf)  # bad input before any store is opened
     path = Path(config.store.path)
     if not path.exists():

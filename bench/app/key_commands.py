@@ -75,6 +75,15 @@ def bench_sealer(args: argparse.Namespace, config: BenchConfig) -> KeySigner | N
                                              option="--passphrase-file"))
 
 
+def lab_keys(args: argparse.Namespace, config: BenchConfig, needed_for: str) -> KeyStore:
+    """The keys folder, which must hold the lab CA's certificate (``needed_for``: why)."""
+    keys = KeyStore(keys_folder(args, config))
+    if not keys.has_ca:
+        raise UserInputError(f"no lab CA certificate in {keys.folder}: {needed_for}; give "
+                             "--keys DIR (docs/keys.md)")
+    return keys
+
+
 def lab_trust(args: argparse.Namespace, config: BenchConfig) -> Trust | None:
     """How to check a seal's or a signature's certificate: against the lab CA of the keys
     folder, or None where there is no CA (the signature is still checked)."""
