@@ -210,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
                          help="speed of the simulated bench")
     console.add_argument("--hardware", action="store_true",
                          help="start with the configured hardware instead of the simulator")
+    console.add_argument("--keys", type=Path, metavar="DIR",
+                         help="the keys folder whose bench key seals the runs (default: "
+                              "keys/ beside the store)")
+    console.add_argument("--passphrase-file", type=Path, metavar="FILE",
+                         help="the bench key's passphrase (or MAGBENCH_KEY_PASSPHRASE; "
+                              "default: a prompt before the console starts)")
     console.set_defaults(func=cmd_console)
 
     demo = sub.add_parser("demo", help="the simulated bench: sweep, multi-position, verification")
@@ -443,10 +449,12 @@ def cmd_config_check(args: argparse.Namespace) -> int:
 
 def cmd_console(args: argparse.Namespace) -> int:
     from bench.app.console.app import MagbenchConsole
+    from bench.app.key_commands import bench_sealer
     from bench.config import load_config
 
-    console = MagbenchConsole(load_config(args.config), sim=not args.hardware,
-                              speed=args.speed)
+    config = load_config(args.config)
+    sealer = bench_sealer(args, config)  # asked now, on the terminal, before the screen
+    console = MagbenchConsole(config, sim=not args.hardware, speed=args.speed, sealer=sealer)
     console.run()
     return EXIT_TERMINATED if console.terminated else 0
 

@@ -50,6 +50,7 @@ from bench.app.console.status_panel import StatusPanel
 from bench.app.console.telemetry import Telemetry, sample_tap
 from bench.app.runner import execute_on
 from bench.app.session import SIM_SPEED, BenchHandles, sim_operator
+from bench.chain import Sealer
 from bench.config import BenchConfig
 from bench.engine import RunSummary
 from bench.errors import UserInputError
@@ -88,10 +89,13 @@ class MagbenchConsole(App):
     def __init__(self, config: BenchConfig | None = None, sim: bool = True,
                  speed: float = SIM_SPEED, lockstep: bool = False,
                  autostart: bool = True, report_dir: Path | None = None,
-                 subscribers: Sequence[rec.Subscriber] = ()) -> None:
-        """``subscribers`` get every run's records too (a test holds a run at a point)."""
+                 subscribers: Sequence[rec.Subscriber] = (),
+                 sealer: Sealer | None = None) -> None:
+        """``subscribers`` get every run's records too (a test holds a run at a point);
+        ``sealer`` (the bench key) seals every run at its end."""
         super().__init__()
         self.subscribers = list(subscribers)
+        self.sealer = sealer
         self.config = config or BenchConfig()
         self.procedures = registry()
         self.telemetry = Telemetry()
@@ -297,7 +301,7 @@ class MagbenchConsole(App):
                 ConsoleOperator(self, effects, stop), operator, self._progress_line,
                 stop=stop, subscribers=[self.progress, sample_tap(self.telemetry),
                                         self.plot_feed, self._event_line,
-                                        *self.subscribers])
+                                        *self.subscribers], sealer=self.sealer)
             self.last_summary = summary
             verdict = f" {summary.verdict.upper()}" if summary.verdict != "none" else ""
             style = "" if summary.status == "finished" else "bold white on red"
