@@ -196,9 +196,12 @@ class RunContext:
             data: Mapping[str, Any] | None = None) -> None:
         self._emit(rec.LogLine, level=kind, message=message, fraction=fraction, data=data)
 
-    def progress(self, message: str, fraction: float | None) -> None:
-        """Progress only (not stored): for long steps."""
-        self._emit(rec.Progress, message=message, fraction=fraction)
+    def progress(self, message: str, fraction: float | None, method: str | None = None,
+                 method_fraction: float | None = None) -> None:
+        """Progress only (not stored): for long steps; a solver's with its method and the
+        fraction of its iterations done (a display's time left for solving)."""
+        self._emit(rec.Progress, message=message, fraction=fraction, method=method,
+                   method_fraction=method_fraction)
 
     def device_event(self, device: str, message: str, **data: Any) -> None:
         self._emit(rec.DeviceEvent, device=device, message=message, data=data)
@@ -312,6 +315,19 @@ def safe_stop(turntable: Turntable | None, ctx: RunContext | None = None) -> boo
         return False
 
 
+def _publish_plan(ctx: RunContext, procedure: Procedure, params: Mapping[str, Any],
+                  rate_hz: float) -> None:
+    """The procedure's plan as a record; a plan that cannot be made is a warning, not a
+    failed run (it only feeds the time left)."""
+    try:
+        plan = procedure.plan(dict(params), rate_hz)
+    except Exception as exc:
+        ctx.log(f"no plan for the time left: {type(exc).__name__}: {exc}", kind="warning")
+        return
+    if plan is not None:
+        ctx._emit(rec.RunPlanned, plan=plan)
+
+
 def describe(devices: Devices) -> dict[str, Any]:
     """Device identities for the run record (the sensor is asked; a failure raises)."""
     ident = devices.sensor.identify()
@@ -365,6 +381,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
                       procedure_version=procedure.version, parameters=dict(params),
                       station=station, operator=operator_name, sensor=identities["sensor"],
                       turntable=identities["turntable"], software_version=__version__)
+            _publish_plan(ctx, procedure, params, devices.rate_hz)
             acquisition.start(lambda samples: ctx._emit(rec.SampleBatch,
                                                         samples=tuple(samples)),
                               on_event=ctx.device_event)  # a sub's reset, as it happens

@@ -21,6 +21,7 @@ from bench.validation import did_you_mean, first_error
 
 if TYPE_CHECKING:
     from bench.engine import RunContext, RunLookup
+    from bench.plan import Plan
 
 
 SEED_MAX = 2**32 - 1  # the largest seed the CLI and the procedures accept
@@ -120,6 +121,12 @@ class Procedure(ABC):
         """Check what needs the store or the devices before the run is recorded and the
         table moves (e.g. that the calibration to verify exists); raise UserInputError."""
         return None  # most procedures need nothing of the kind
+
+    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan | None:
+        """The steps this run will take with their durations, and its methods, from the
+        parameters and the sensor's rate (``bench.plan``); None: no plan (the time left
+        is then scaled from the time elapsed)."""
+        return None
 
     @abstractmethod
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:

@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from bench.plan import Plan
 from bench.ports import Sample
 
 if TYPE_CHECKING:
@@ -52,6 +53,15 @@ class RunStarted(Record):
 
 
 @dataclass(frozen=True)
+class RunPlanned(Record):
+    """The procedure's plan (its steps' durations, its methods), once, after
+    ``RunStarted``; not stored: it is derived from the parameters, which are."""
+
+    kind: ClassVar[str] = "run_planned"
+    plan: Plan
+
+
+@dataclass(frozen=True)
 class StepStarted(Record):
     kind: ClassVar[str] = "step"
     name: str
@@ -66,6 +76,8 @@ class Progress(Record):
     kind: ClassVar[str] = "progress"
     message: str
     fraction: float | None = None
+    method: str | None = None  # a solver's progress: the method ...
+    method_fraction: float | None = None  # ... and its iterations done of its iterations
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from bench.calibration.metrics import field_metrics
 from bench.calibration.objective import PaperObjective
 from bench.calibration.observability import Observability, assess
 from bench.calibration.optimizers import OPTIMIZERS
+from bench.calibration.optimizers.base import IterationCallback
 from bench.calibration.params import pack, unpack
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.screening import Outliers
@@ -101,11 +102,14 @@ class _Solution:
 def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_deg: float,
               seed: int | None = None, population: int = 20, iterations: int = 600,
               robust_loss: str | None = None, thermal: str = "auto",
-              search: str = "data") -> CalibrationResult:
+              search: str = "data", progress: IterationCallback | None = None
+              ) -> CalibrationResult:
     """Solve for K and b with the chosen method.
 
     ``thermal`` is ``auto``, ``off`` or ``linear`` (see ``thermal.py``); ``search`` the
     optimisers' box: ``data`` (from the ellipsoid fit) or ``paper`` (eq. 12, ±2 and ±50 µT).
+    ``progress(done, iterations)`` hears a population search's iterations (about 100 calls
+    a search; auto's only if it falls back to ISO); the result does not depend on it.
     """
     _check_arguments(samples, method, population, iterations, thermal, search)
     start = time.perf_counter()
@@ -120,9 +124,11 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
     # auto's solution; for the other methods, the data's own noise level and disturbed
     # stretches, which the checks below need
     auto = solve(kept, field_uT, dip_deg, seed, population, iterations,
-                 notes if method == "auto" else None, global_search=method == "auto")
+                 notes if method == "auto" else None, global_search=method == "auto",
+                 progress=progress if method == "auto" else None)
     if method in OPTIMIZERS:
-        sol = _optimise(kept, method, field_uT, dip_deg, seed, population, iterations, search)
+        sol = _optimise(kept, method, field_uT, dip_deg, seed, population, iterations, search,
+                        progress)
     elif method == "lm":
         t0 = time.perf_counter()
         fit = classical.calibrate_lm(g, m, field_uT, dip_deg, loss=robust_loss or "linear")
@@ -187,17 +193,24 @@ def _check_arguments(samples: SampleSet, method: str, population: int, iteration
 
 
 def _optimise(samples: SampleSet, method: str, field_uT: float, dip_deg: float,
-              seed: int | None, population: int, iterations: int, search: str) -> _Solution:
+              seed: int | None, population: int, iterations: int, search: str,
+              progress: IterationCallback | None = None) -> _Solution:
     """A population optimiser on the paper's objective, in a box centred on 0 (the box
     from the data, shifted: see ``bounds.py``)."""
     box = search_box(samples.m, field_uT, search)
     objective = ShiftedObjective(PaperObjective(samples.g, samples.m, field_uT, dip_deg),
                                  box.centre)
     opt = OPTIMIZERS[method](objective, box.lb - box.centre, box.ub - box.centre,
-                             population=population, iterations=iterations, seed=seed)
+                             population=population, iterations=iterations, seed=seed,
+                             callback=progress, every=progress_every(iterations))
     theta = opt.x + box.centre
     return _Solution(theta, opt.evaluations, opt.runtime_s, history=opt.history,
                      bound_hits=box.hits(theta))
+
+
+def progress_every(iterations: int) -> int:
+    """Iterations between progress calls: about 100 a search, whatever its length."""
+    return max(1, iterations // 100)
 
 
 def _check_invertible(method: str, theta: Array) -> None:

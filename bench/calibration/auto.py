@@ -20,6 +20,7 @@ from bench.calibration.disturbance import flag_disturbed
 from bench.calibration.metrics import disturbed_stretches
 from bench.calibration.objective import PaperObjective
 from bench.calibration.optimizers import OPTIMIZERS
+from bench.calibration.optimizers.base import IterationCallback
 from bench.calibration.reduced import fit_planar
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.single_axis import detect
@@ -45,7 +46,7 @@ class AutoFit:
 
 def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None = None,
           population: int = 20, iterations: int = 600, notes: list[str] | None = None,
-          global_search: bool = True) -> AutoFit:
+          global_search: bool = True, progress: IterationCallback | None = None) -> AutoFit:
     """The lab's solution; also the data's own noise level for the observability check."""
     g, m = samples.g, samples.m
     notes = [] if notes is None else notes
@@ -68,7 +69,8 @@ def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None 
         box = search_box(m, field_uT)
         objective = ShiftedObjective(PaperObjective(g, m, field_uT, dip_deg), box.centre)
         opt = OPTIMIZERS["iso"](objective, box.lb - box.centre, box.ub - box.centre,
-                                population=population, iterations=iterations, seed=seed)
+                                population=population, iterations=iterations, seed=seed,
+                                callback=progress, every=max(1, iterations // 100))
         polished = classical.fit_lm(residuals, opt.x + box.centre, start="iso")
         evaluations += opt.evaluations + polished.evaluations
         history = opt.history

@@ -10,6 +10,9 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 PopulationObjective = Callable[[Array], Array]  # (P×D) → (P,)
+# (iterations done, iterations): called every ``every`` iterations and after the last, for
+# a progress display; it never sees or changes the search, so results are bit-identical
+IterationCallback = Callable[[int, int], None]
 
 
 @dataclass

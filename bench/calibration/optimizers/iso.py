@@ -58,6 +58,7 @@ import numpy as np
 
 from bench.calibration.optimizers.base import (
     Array,
+    IterationCallback,
     OptimizerResult,
     PopulationObjective,
     clip_,
@@ -172,7 +173,8 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
 
 def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
         iterations: int = 600, seed: int | None = None,
-        options: ISOOptions = ISOOptions()) -> OptimizerResult:
+        options: ISOOptions = ISOOptions(), callback: IterationCallback | None = None,
+        every: int = 10) -> OptimizerResult:
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     n = population
@@ -209,6 +211,8 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         np.minimum(fx, fc, out=fx)
         evaluations += n
         history[k] = fx.min()
+        if callback is not None and ((k + 1) % every == 0 or k + 1 == iterations):
+            callback(k + 1, iterations)
     best = int(np.argmin(fx))
     return OptimizerResult("iso", x[best].copy(), float(fx[best]), history, evaluations,
                            time.perf_counter() - start, seed)

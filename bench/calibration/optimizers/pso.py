@@ -15,6 +15,7 @@ import numpy as np
 
 from bench.calibration.optimizers.base import (
     Array,
+    IterationCallback,
     OptimizerResult,
     PopulationObjective,
     clip_,
@@ -32,7 +33,8 @@ class PSOOptions:
 
 def pso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
         iterations: int = 600, seed: int | None = None,
-        options: PSOOptions = PSOOptions()) -> OptimizerResult:
+        options: PSOOptions = PSOOptions(), callback: IterationCallback | None = None,
+        every: int = 10) -> OptimizerResult:
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     dim = len(lb)
@@ -58,5 +60,7 @@ def pso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         pbest_f[improved] = fx[improved]
         g = int(np.argmin(pbest_f))
         history[t] = pbest_f[g]
+        if callback is not None and ((t + 1) % every == 0 or t + 1 == iterations):
+            callback(t + 1, iterations)
     return OptimizerResult("pso", pbest[g].copy(), float(pbest_f[g]), history,
                            population * (iterations + 1), time.perf_counter() - start, seed)

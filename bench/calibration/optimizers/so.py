@@ -33,6 +33,7 @@ import numpy as np
 
 from bench.calibration.optimizers.base import (
     Array,
+    IterationCallback,
     OptimizerResult,
     PopulationObjective,
     clip_,
@@ -68,7 +69,8 @@ def accept(x: Array, fx: Array, cand: Array, fc: Array) -> None:
 
 def so(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
        iterations: int = 600, seed: int | None = None,
-       intensity: str = "linked") -> OptimizerResult:
+       intensity: str = "linked", callback: IterationCallback | None = None,
+       every: int = 10) -> OptimizerResult:
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     dim = len(lb)
@@ -83,6 +85,8 @@ def so(objective: PopulationObjective, lb: Array, ub: Array, *, population: int 
         cand = clip_(practice_step(x, t, lb, ub, r, branch), lb, ub)
         accept(x, fx, cand, objective(cand))
         history[t - 1] = fx.min()
+        if callback is not None and (t % every == 0 or t == iterations):
+            callback(t, iterations)
     best = int(np.argmin(fx))
     return OptimizerResult("so", x[best].copy(), float(fx[best]), history,
                            population * (2 * iterations + 1), time.perf_counter() - start, seed)
