@@ -142,7 +142,7 @@ def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios, tm
     assert code == 1  # the degraded case, as on the pool
     cluster_docs = _cases(tmp_path / "d")
     assert sorted(cluster_docs) == sorted(pool) and len(pool) == 4
-    assert len({d["worker"] for d in cluster_docs.values()}) == 2  # both workers took cases
+    assert len({d["dask_worker"] for d in cluster_docs.values()}) == 2  # both took cases
     for cid, doc in cluster_docs.items():
         mine = {k: v["value"] for k, v in pool[cid]["figures"].items() if not is_timing(k)}
         theirs = {k: v["value"] for k, v in doc["figures"].items() if not is_timing(k)}

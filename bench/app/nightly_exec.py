@@ -1,7 +1,9 @@
 """Where the cases run: a local process pool, or a Dask distributed cluster.
 
-Each case is independent (its own simulated bench in lock-step, its own temporary store),
-so the coordinator only hands out ``CaseSpec``s and collects the result dicts.  A cluster's
+Each case is independent (its own simulated bench in lock-step, its own temporary store)
+and runs in a process of its own (``nightly_worker``), on this machine or started by a Dask
+worker, so that a hung case can be killed; the coordinator only hands out ``CaseSpec``s and
+collects the result dicts.  A cluster's
 workers must run the same magbench (version and git sha) as the coordinator: figures from
 another build would be compared with tonight's as if they were ours.
 
@@ -25,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import __version__
-from bench.app.nightly_case import CaseSpec, case_id, run_case
+from bench.app.nightly_case import CaseSpec, case_id
 from bench.app.nightly_scenarios import load
 
 REPO = Path(__file__).resolve().parents[2]
@@ -149,7 +151,7 @@ def run_dask(specs: Sequence[CaseSpec], client: Any) -> Iterator[dict[str, Any]]
     finish.  A worker lost mid-case is an infrastructure error."""
     from distributed import as_completed
 
-    futures = [client.submit(run_case, spec, pure=False, key=f"nightly-{i}-{spec.seed}")
+    futures = [client.submit(run_on_worker, spec, pure=False, key=f"nightly-{i}-{spec.seed}")
                for i, spec in enumerate(specs)]
     try:
         for future in as_completed(futures):
@@ -160,6 +162,16 @@ def run_dask(specs: Sequence[CaseSpec], client: Any) -> Iterator[dict[str, Any]]
     finally:
         for future in futures:
             future.cancel()
+
+
+def run_on_worker(spec: CaseSpec) -> dict[str, Any]:
+    """A case on a Dask worker: in a process of its own, as on the local pool (so that the
+    hard timeout can kill it there too), the worker's address added."""
+    from distributed import get_worker
+
+    doc = _run_in_process(spec, set())
+    doc["dask_worker"] = get_worker().address
+    return doc
 
 
 Runner = Callable[[Sequence[CaseSpec]], Iterator[dict[str, Any]]]
