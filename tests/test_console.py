@@ -298,9 +298,10 @@ def test_the_status_panel_polls_at_5_hz_of_bench_time(tmp_path: Path) -> None:
             assert s.table_t is not None and s.link_t is not None
             rate = (s.polls - 1) / s.now  # the first poll is at the session's start
             assert rate >= 1 / POLL_S * 0.95, rate
-            await wait_for(pilot, lambda: "SN SIM-" in str(main(app, "#status-panel").render()))
-            panel = str(main(app, "#status-panel").render())
-            assert "TABLE ok" in panel and "e-stop ok" in panel and "SN SIM-" in panel
+            def panel_shows_all() -> bool:  # one redraw with all three (each is re-read)
+                panel = str(main(app, "#status-panel").render())
+                return all(w in panel for w in ("TABLE ok", "e-stop ok", "SN SIM-"))
+            await wait_for(pilot, panel_shows_all)
 
     scenario(run)
 
