@@ -5,7 +5,9 @@ the history rule on the stored results (``--resume`` re-judges without running a
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
 import shutil
 import xml.etree.ElementTree as ET
@@ -70,10 +72,12 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def night(scenarios: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
-    """Two seeds of both scenarios on the local pool (4 cases, 2 workers)."""
+    """Two seeds of both scenarios on the local pool (4 cases, 2 workers), the folders given
+    relative to the current one (the cases' processes run elsewhere)."""
     out = tmp_path_factory.mktemp("night") / "out"
-    code = main(["nightly", "--scenarios", str(scenarios), "--seeds", "2", "--workers", "2",
-                 "--out", str(out), "--history", str(out.parent / "history.sqlite")])
+    with contextlib.chdir(out.parent):
+        code = main(["nightly", "--scenarios", os.path.relpath(scenarios), "--seeds", "2",
+                     "--workers", "2", "--out", "out", "--history", "history.sqlite"])
     return out, code
 
 

@@ -112,7 +112,8 @@ def run_nightly(args: argparse.Namespace) -> int:
         pass
     now = dt.datetime.now(dt.UTC)
     night = campaign["night"] if campaign else now.strftime("%Y-%m-%dT%H:%M:%SZ")
-    specs = [CaseSpec(str(s.path), seed, str(out), args.timeout)
+    # absolute: a case's process runs in the repository, not in the caller's folder
+    specs = [CaseSpec(str(s.path.resolve()), seed, str(out.resolve()), args.timeout)
              for s in scenarios for seed in range(1, seeds + 1)]
     ids = [case_id(s.name, s.procedure, seed)
            for s in scenarios for seed in range(1, seeds + 1)]

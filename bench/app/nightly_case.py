@@ -34,6 +34,9 @@ from bench.store import Store
 
 # figure → (unit, better); a method's figures are "<method>.<name>"
 METHOD_FIGURES = {"azimuth_deg": ("deg", "lower"), "azimuth_vs_floor": ("ratio", "lower"),
+                  # a result given without a warning: what a lab would use unaware (a
+                  # result that warns "do not use" counts 0 here, and 1 in `warned`)
+                  "unwarned_vs_floor": ("ratio", "lower"), "warned": ("bool", "lower"),
                   "field_rms_nT": ("nT", "lower"), "dip_rms_deg": ("deg", "lower"),
                   "heading_vs_encoder_deg": ("deg", "lower"), "solve_s": ("s", "lower")}
 CASE_FIGURES = {"floor.azimuth_deg": ("deg", "lower"), "floor.field_rms_nT": ("nT", "lower"),
@@ -274,9 +277,10 @@ def _figures(store: Store, summary: Any, procedure: str, tap: _TruthTap, scenari
         method = result.method if seen[result.method] == 1 else \
             f"{result.method}#{seen[result.method]}"
         azimuth = angle_error(truth, result.K, result.b) if len(matched) else None
-        values = {"azimuth_deg": azimuth,
-                  "azimuth_vs_floor": azimuth / floor if azimuth is not None and floor
-                  else None,
+        vs_floor = azimuth / floor if azimuth is not None and floor else None
+        values = {"azimuth_deg": azimuth, "azimuth_vs_floor": vs_floor,
+                  "unwarned_vs_floor": 0.0 if result.warnings else vs_floor,
+                  "warned": float(bool(result.warnings)),
                   "field_rms_nT": 1e3 * result.metrics.get("field_error_rms_uT", np.nan),
                   "dip_rms_deg": result.metrics.get("dip_error_rms_deg"),
                   "solve_s": result.runtime_s}
