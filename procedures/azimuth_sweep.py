@@ -14,8 +14,10 @@ from typing import Any
 from pydantic import Field
 
 from bench.engine import RunContext
+from bench.plan import Plan
 from bench.procedure import Procedure
 from procedures.common import (
+    Planner,
     SolverParameters,
     compare_methods,
     paired_samples,
@@ -34,6 +36,13 @@ class AzimuthSweep(Procedure):
                                   description="outer-axis rate during a revolution, deg/s")
         magnet_positions: int = Field(3, ge=1, le=12,
                                       description="revolutions, one per magnet position")
+
+    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
+        p = Planner()
+        p.prepare(0.0)
+        for i in range(params["magnet_positions"]):
+            p.revolution(f"rev {i + 1}", params["rate_deg_s"])
+        return p.plan(params["methods"], params["iterations"])
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = params["methods"]

@@ -12,6 +12,8 @@ from pydantic import Field
 from bench.calibration import calibrate
 from bench.engine import RunContext
 from bench.errors import UserInputError
+from bench.operator import OperatorAbort
+from bench.plan import Plan, PlannedSolve, PlannedStep, move_time
 from bench.ports import Axis
 from bench.procedure import SEED_MAX, Parameters, choice_list
 from bench.samples import SampleSet
@@ -33,6 +35,11 @@ class SolverParameters(Parameters):
 
 
 OUTER_ACCEL = 60.0  # deg/s², gentle for the sub and its cable
+POPULATION_METHODS = ("pso", "so", "iso")
+# positioning moves give no rate: the plan assumes the table's usual limits (the simulated
+# table's defaults); only the time left depends on them
+INNER_POSITIONING = (30.0, 60.0)  # deg/s, deg/s²
+OUTER_POSITIONING = (360.0, 720.0)
 
 
 def prepare_table(ctx: RunContext, inner_deg: float = 0.0) -> None:
@@ -51,7 +58,55 @@ def set_tilt(ctx: RunContext, inner_deg: float) -> None:
         tt.move_to(Axis.INNER, inner_deg)
         tt.wait_in_position(Axis.INNER, ctx.timeout(abs(inner_deg) / 20.0 + 10.0))
 
-    ctx.step(f"tilt to {inner_deg:g}°", tilt)
+    ctx.step(tilt_step(inner_deg), tilt)
+
+
+def tilt_step(inner_deg: float) -> str:
+    return f"tilt to {inner_deg:g}°"
+
+
+def to_start_step(segment: str) -> str:
+    return f"{segment}: outer axis to 0°"
+
+
+def revolution_step(segment: str, rate_deg_s: float) -> str:
+    return f"{segment}: one revolution at {rate_deg_s:g}°/s"
+
+
+class Planner:
+    """A procedure's plan, built with the same step names as its run (``bench.plan``);
+    it follows the table's angles so each move is planned from where the last ended."""
+
+    def __init__(self) -> None:
+        self.steps: list[PlannedStep] = []
+        self.inner = self.outer = 0.0  # homed
+
+    def add(self, name: str, seconds: float) -> None:
+        self.steps.append(PlannedStep(name, float(seconds)))
+
+    def prepare(self, inner_deg: float) -> None:
+        """``prepare_table``: enabling takes no time; homing is not planned."""
+        self.add("enable the turntable", 0.0)
+        self.tilt(inner_deg)
+
+    def tilt(self, inner_deg: float) -> None:
+        self.add(tilt_step(inner_deg), move_time(inner_deg - self.inner, *INNER_POSITIONING))
+        self.inner = inner_deg
+
+    def outer_to(self, name: str, angle_deg: float) -> None:
+        delta = (angle_deg - self.outer + 180.0) % 360.0 - 180.0  # the shortest way
+        self.add(name, move_time(delta, *OUTER_POSITIONING))
+        self.outer = angle_deg % 360.0
+
+    def revolution(self, segment: str, rate_deg_s: float) -> None:
+        self.outer_to(to_start_step(segment), 0.0)
+        self.add(revolution_step(segment, rate_deg_s), move_time(360.0, rate_deg_s,
+                                                                 OUTER_ACCEL))
+
+    def plan(self, methods: Sequence[str] = (), iterations: int = 0) -> Plan:
+        return Plan(tuple(self.steps), tuple(
+            PlannedSolve(m, iterations if m in POPULATION_METHODS else None)
+            for m in methods))
 
 
 def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
@@ -77,8 +132,8 @@ def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
             tt.wait_in_position(Axis.OUTER, ctx.timeout(360.0 / rate_deg_s + 20.0))
         return label
 
-    ctx.step(f"{segment}: outer axis to 0°", to_start, fraction)
-    return ctx.step(f"{segment}: one revolution at {rate_deg_s:g}°/s", turn, fraction)
+    ctx.step(to_start_step(segment), to_start, fraction)
+    return ctx.step(revolution_step(segment, rate_deg_s), turn, fraction)
 
 
 def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
@@ -88,19 +143,34 @@ def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
 
     ``revolutions`` (turns about the sensor z axis) get the encoder-referenced heading
     check, each with its own reference direction (a magnet moved between turns shifts it).
+    Each method's iterations go out as progress records; a stop (STOP ALL) ends the
+    comparison at the next one instead of after the last method.
     """
     ctx.acquisition.pause()  # nothing to measure while solving
     ref = ctx.reference
     summary: dict[str, Any] = {}
+    n = max(len(methods), 1)
     for i, method in enumerate(methods):
-        ctx.progress(f"solving with {method}", i / max(len(methods), 1))
+        def iterated(done: int, total: int, i: int = i, method: str = method) -> None:
+            if ctx.stop.is_set():
+                raise OperatorAbort("stopped by the operator")
+            ctx.progress(f"solving with {method}: iteration {done} of {total}",
+                         (i + done / total) / n, method=method, method_fraction=done / total)
+
+        if ctx.stop.is_set():
+            raise OperatorAbort("stopped by the operator")
+        ctx.progress(f"solving with {method}", i / n, method=method, method_fraction=0.0)
         try:
             result = calibrate(samples, method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
-                               seed=seed, population=population, iterations=iterations)
+                               seed=seed, population=population, iterations=iterations,
+                               progress=iterated)
         except UserInputError as exc:  # one method failing must not end the comparison
             summary[method] = {"error": str(exc)}
             ctx.log(f"{method}: no solution: {exc}", kind="warning")
             continue
+        finally:
+            if not ctx.stop.is_set():
+                ctx.progress(f"{method} done", (i + 1) / n, method=method, method_fraction=1.0)
         ctx.record_result(result)
         row = {"field_error_rms_uT": result.metrics["field_error_rms_uT"],
                "identifiable": result.observability.identifiable, "model": result.model,

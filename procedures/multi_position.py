@@ -14,9 +14,11 @@ from bench.calibration.observability import rotation_axis
 from bench.certificates import FITTED_SEGMENTS
 from bench.coverage import SECTIONS, field_direction_coverage  # in the core: reports use it
 from bench.engine import RunContext
+from bench.plan import Plan
 from bench.procedure import Procedure, number_list
 from procedures.common import (
     Methods,
+    Planner,
     SolverParameters,
     compare_methods,
     prepare_table,
@@ -49,13 +51,36 @@ class MultiPosition(Procedure):
         methods: Methods = Field(("auto",), description="methods to compare, comma-separated "
                                                          "(auto, the lab's result, always runs)")
 
-    def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
+    @staticmethod
+    def _methods(params: dict[str, Any]) -> tuple[str, ...]:
         methods = tuple(params["methods"])
-        if "auto" not in methods:
-            methods = (*methods, "auto")
+        return methods if "auto" in methods else (*methods, "auto")
+
+    @staticmethod
+    def _attitudes(params: dict[str, Any]) -> list[tuple[float, float]]:
+        """(roll, tilt) of each revolution, in order."""
         plan = [(0.0, tilt) for tilt in params["tilts_deg"]]
         for roll in params["reclamp_rolls_deg"]:
             plan += [(roll, tilt) for tilt in params["reclamp_tilts_deg"]]
+        return plan
+
+    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
+        attitudes = self._attitudes(params)
+        p = Planner()
+        p.prepare(attitudes[0][1] if attitudes else 0.0)
+        roll_now = 0.0
+        for roll, tilt in attitudes:
+            if roll != roll_now:
+                p.tilt(0.0)
+                roll_now = roll
+            p.tilt(tilt)
+            p.revolution(f"roll {roll:g} tilt {tilt:g}", params["rate_deg_s"])
+        p.tilt(0.0)
+        return p.plan(self._methods(params), params["iterations"])
+
+    def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
+        methods = self._methods(params)
+        plan = self._attitudes(params)
         ctx.prompt("Clamp the sub at roll 0°", kind="reclamp", roll_deg=0.0)
         prepare_table(ctx, inner_deg=plan[0][1] if plan else 0.0)
         roll_now = 0.0

@@ -12,8 +12,9 @@ from pydantic import Field
 
 from bench import procedure
 from bench.engine import RunContext
+from bench.plan import Plan
 from bench.procedure import Procedure
-from procedures.common import prepare_table
+from procedures.common import Planner, prepare_table
 
 
 class NoiseCheck(Procedure):
@@ -26,6 +27,12 @@ class NoiseCheck(Procedure):
         limit_uT: float = Field(0.2, ge=0.001, le=100.0,
                                 description="largest allowed standard deviation per "
                                             "magnetometer axis, µT")
+
+    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
+        p = Planner()
+        p.prepare(0.0)
+        p.add(f"record {params['samples']} samples at rest", params["samples"] / rate_hz)
+        return p.plan()
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         prepare_table(ctx, inner_deg=0.0)

@@ -16,10 +16,11 @@ from bench import procedure
 from bench.calibration.params import apply
 from bench.certificates import APPLIED_KEY
 from bench.engine import RunContext, RunLookup
+from bench.plan import Plan
 from bench.ports import Axis
 from bench.procedure import Procedure, number_list
 from bench.verification_math import station_errors, station_name
-from procedures.common import prepare_table, set_tilt
+from procedures.common import Planner, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")
 CALIBRATION_PATTERN = r"^(|none|[0-9]{1,18}|R-[0-9]{8}-[0-9]{4,})$"
@@ -47,6 +48,18 @@ class Verification(Procedure):
         if params["calibration"] != AS_FOUND:
             lookup.find_calibration(sensor=lookup.sensor_serial,
                                     run=params["calibration"] or None)
+
+    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
+        p = Planner()
+        p.prepare(params["tilts_deg"][0])
+        n = params["samples_per_station"]
+        for tilt, azimuth in itertools.product(params["tilts_deg"], params["azimuths_deg"]):
+            name = station_name(tilt, azimuth)
+            p.tilt(tilt)
+            p.outer_to(f"station {name}: outer to {azimuth:g}°", azimuth)
+            p.add(f"station {name}: record {n} samples", n / rate_hz)
+        p.tilt(0.0)
+        return p.plan()
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         if params["calibration"] == AS_FOUND:

@@ -54,6 +54,9 @@ class ProgressPrinter:
 def progress_lines(progress: Callable[[str, float | None], None]) -> rec.Subscriber:
     """A record subscriber that shows steps, log lines and progress as (message, fraction)."""
     def on_record(record: rec.Record) -> None:
+        if isinstance(record, rec.Progress) and record.method is not None and \
+                record.method_fraction != 0.0:
+            return  # a solver's iterations: one line as each method starts is enough
         match record:
             case rec.StepStarted(name=message, fraction=fraction) | \
                     rec.LogLine(message=message, fraction=fraction) | \

@@ -104,7 +104,9 @@ class MagbenchConsole(App):
         self.autostart = autostart
         self.report_dir = report_dir or Path.cwd()
         self.stop_signal = threading.Event()
-        self.progress = ProgressModel()
+        # the time left in wall seconds: the run clock divided by the simulation's speed
+        # (1 on hardware); in lock-step the clock has no speed, so run-clock seconds
+        self.progress = ProgressModel(speed=None if lockstep else speed if sim else 1.0)
         self.plot_feed = PlotFeed()
         self.last_summary: RunSummary | None = None
         self.stop_sent_at: float | None = None  # bench clock time of the last STOP ALL
@@ -168,7 +170,7 @@ class MagbenchConsole(App):
             fn(*args)
         now = self.session.now()
         self.main(StatusPanel).show(self.telemetry.snapshot(), now)
-        self.main(ProgressPanel).show(self.progress.state, now)
+        self.main(ProgressPanel).show(self.progress.state, now, self.progress.wall())
         self._report_session()
         log = self.main("#log", RichLog)
         while self._log_lines:

@@ -18,7 +18,10 @@ from textual.widgets import DataTable, Static
 
 from bench.store import Store
 
-COLUMNS = ("run", "procedure", "state", "started", "operator", "samples")
+# (label, width): 72 columns with their gaps, so 80 columns hold the table and its
+# scrollbar without a horizontal scroll (a longer operator's name is cut)
+COLUMNS = (("run", 15), ("procedure", 14), ("state", 13), ("started", 11),
+           ("operator", 10), ("samples", 7))
 
 
 def load_runs(path: Path, limit: int = 100) -> list[Any]:
@@ -37,12 +40,14 @@ class HistoryTable(DataTable):
 
     def on_mount(self) -> None:
         self.cursor_type = "row"
-        self.add_columns(*COLUMNS)
+        self.cell_padding = 0
+        for label, width in COLUMNS:
+            self.add_column(label, width=width + 1)  # one space between columns
 
     def show_runs(self, runs: Sequence[Any]) -> None:
         self.clear()
         for run in runs:
-            started = (run.started_at or "")[:16].replace("T", " ")
+            started = (run.started_at or "")[5:16].replace("T", " ")  # MM-DD hh:mm
             self.add_row(*(Text(str(v)) for v in (run.uid, run.procedure, run.state, started,
                                                   run.operator, run.sample_count)),
                          key=run.uid)

@@ -28,6 +28,10 @@ ABORT = "abort"
 CONFIRM_TEXT = ("Before the table moves: is the sub clamped, its cable free, and is "
                 "everyone clear of the table?")
 
+# the app's F9 is a priority binding and works in a dialog, but a modal screen's footer
+# lists only its own bindings: each dialog repeats it, so STOP ALL is labelled at all times
+STOP_ALL = Binding("f9", "app.stop_all", "STOP ALL", priority=True, key_display="F9")
+
 _DIALOG_CSS = """
 {name} {{ align: center bottom; background: $background 40%; }}
 {name} > Vertical {{ width: 76; max-width: 100%; height: auto; max-height: 16;
@@ -43,6 +47,7 @@ class AskScreen(ModalScreen[str]):
     and the progress stay in sight above it."""
 
     DEFAULT_CSS = _DIALOG_CSS.format(name="AskScreen")
+    BINDINGS = [STOP_ALL]
 
     def __init__(self, message: str, answers: Sequence[str]) -> None:
         super().__init__()
@@ -71,7 +76,7 @@ class ConfirmScreen(ModalScreen[bool]):
     """The confirmation before the first motion; Cancel has the focus."""
 
     DEFAULT_CSS = _DIALOG_CSS.format(name="ConfirmScreen")
-    BINDINGS = [Binding("escape", "cancel", "Cancel")]
+    BINDINGS = [STOP_ALL, Binding("escape", "cancel", "Cancel")]
 
     def __init__(self, what: str) -> None:
         super().__init__()
@@ -102,7 +107,7 @@ class CertificateScreen(ModalScreen[dict | None]):
     CertificateScreen Input { width: 1fr; }
     CertificateScreen Label { width: 18; }
     """
-    BINDINGS = [Binding("escape", "cancel", "Cancel")]
+    BINDINGS = [STOP_ALL, Binding("escape", "cancel", "Cancel")]
 
     def __init__(self, uid: str) -> None:
         super().__init__()

@@ -2,15 +2,31 @@
 
 Steps and log lines carry the fraction of the whole run; a ``progress`` record's fraction
 is of the long step it belongs to (the method comparison: methods done of methods), so it
-is placed between the fraction reached before it and the end.  The time left is the run
-clock's elapsed time scaled by what is left, refreshed on every record and on the panel's
-tick; the procedure's planned motion is not read here (see the report of issue 14).
+is placed between the fraction reached before it and the end.
+
+The time left comes from what the run still has to do:
+
+* acquisition: the procedure's plan (``RunPlanned``: each step's planned duration) from the
+  current step on: what is left of the current step (its planned duration less the run
+  clock's time since it started; a prompt ends it) plus the planned steps after it. That is
+  run-clock time; with ``speed`` (the simulated bench's speed; 1 on hardware) it is divided
+  down to wall seconds, and in lock-step (``speed`` None, the clock has no speed) it stays
+  in run-clock seconds. The operator's answers and homing are not in the plan.
+* solving: the current method's wall time so far over the fraction of its iterations done,
+  plus the methods still to come, each estimated from the methods done (per iteration for
+  the population methods, as a mean for the others; an iteration of ``so`` costs two of
+  ``pso`` or ``iso``) or from the current method's rate. Wall time, because solving does
+  not move the bench's clock in lock-step.
+
+A run without a plan falls back to the elapsed run-clock time scaled by what is left.
 """
 
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 from rich.text import Text
 from textual.app import ComposeResult
@@ -18,6 +34,64 @@ from textual.containers import Horizontal
 from textual.widgets import ProgressBar, Static
 
 from bench import records as rec
+from bench.plan import Plan, PlannedSolve
+
+WORK = {"pso": 1.0, "iso": 1.0, "so": 2.0}  # objective calls per iteration, per member
+
+
+@dataclass(frozen=True)
+class Finished:
+    method: str
+    iterations: int | None
+    seconds: float  # wall
+
+
+@dataclass(frozen=True)
+class SolveState:
+    """The method being solved: its fraction of iterations and when it started (wall)."""
+
+    method: str
+    iterations: int | None
+    fraction: float
+    started_wall: float
+    last_wall: float
+    to_come: tuple[PlannedSolve, ...] = ()
+    finished: tuple[Finished, ...] = ()
+
+    def seconds_left(self, wall: float | None) -> float | None:
+        elapsed = max(0.0, (self.last_wall if wall is None else wall) - self.started_wall)
+        per_unit = _per_unit(self.finished)
+        now_rate = None
+        if self.fraction > 0 and self.method in WORK and self.iterations:
+            now_rate = elapsed / (self.fraction * self.iterations * WORK[self.method])
+        if per_unit is None:
+            per_unit = now_rate
+        if self.fraction > 0:
+            current: float | None = elapsed * (1.0 - self.fraction) / self.fraction
+        else:
+            estimate = _estimate(PlannedSolve(self.method, self.iterations), self.finished,
+                                 per_unit)
+            current = None if estimate is None else max(0.0, estimate - elapsed)
+        later = [_estimate(s, self.finished, per_unit) for s in self.to_come]
+        if current is None and all(x is None for x in later):
+            return None
+        return (current or 0.0) + sum(x for x in later if x is not None)
+
+
+def _per_unit(finished: tuple[Finished, ...]) -> float | None:
+    """Wall seconds per (iteration × cost) of the population methods done."""
+    done = [(f.seconds, f.iterations * WORK[f.method]) for f in finished
+            if f.method in WORK and f.iterations]
+    units = sum(u for _, u in done)
+    return sum(s for s, _ in done) / units if units else None
+
+
+def _estimate(solve: PlannedSolve, finished: tuple[Finished, ...],
+              per_unit: float | None) -> float | None:
+    if solve.method in WORK and solve.iterations:
+        return None if per_unit is None else per_unit * solve.iterations * WORK[solve.method]
+    others = [f.seconds for f in finished if f.method not in WORK]
+    return sum(others) / len(others) if others else None
 
 
 @dataclass(frozen=True)
@@ -28,52 +102,141 @@ class ProgressState:
     started_t: float | None = None
     last_t: float | None = None
     ended: str | None = None  # the run's status once it ended
+    planned: bool = False  # the run published a plan
+    motion_after_s: float = 0.0  # planned run-clock seconds after the current step
+    step_planned_s: float = 0.0  # the current step's planned duration
+    step_started_t: float | None = None  # None: the current step is done (or not planned)
+    solve: SolveState | None = None
+    speed: float | None = None  # run-clock seconds per wall second; None: lock-step
 
-    def time_left_s(self, now: float | None) -> float | None:
-        if not self.running or self.started_t is None or self.fraction <= 0.01:
+    def motion_left_s(self, now: float | None) -> float:
+        """Planned motion still to come, in run-clock seconds."""
+        left = self.motion_after_s
+        if self.step_started_t is not None:
+            t = now if now is not None else self.last_t or 0.0
+            left += max(0.0, self.step_planned_s - (t - self.step_started_t))
+        return left
+
+    def time_left_s(self, now: float | None, wall: float | None = None) -> float | None:
+        """Seconds left (see the module's docstring); ``now`` is the run clock's time,
+        ``wall`` the wall clock's (``time.monotonic``)."""
+        if not self.running:
+            return None
+        if self.planned:
+            motion = self.motion_left_s(now)
+            motion = motion / self.speed if self.speed else motion
+            solving = self.solve.seconds_left(wall) if self.solve is not None else None
+            if self.solve is not None and solving is None:
+                return None  # solving and nothing to estimate it from yet
+            return motion + (solving or 0.0)
+        if self.started_t is None or self.fraction <= 0.01:
             return None
         elapsed = (now if now is not None else self.last_t or 0.0) - self.started_t
         return max(0.0, elapsed * (1.0 - self.fraction) / self.fraction)
 
 
 class ProgressModel:
-    """A run-record subscriber; the UI reads ``state`` on its tick."""
+    """A run-record subscriber; the UI reads ``state`` on its tick.
 
-    def __init__(self) -> None:
+    ``speed``: how much faster than the wall clock the run clock goes (the simulated
+    bench's speed, 1 on hardware, None in lock-step); ``wall``: the wall clock, stamped on
+    each solver record as it arrives (a test gives its own).
+    """
+
+    def __init__(self, speed: float | None = 1.0,
+                 wall: Callable[[], float] = time.monotonic) -> None:
         self._lock = threading.Lock()
-        self.state = ProgressState()
+        self.speed, self.wall = speed, wall
+        self.state = ProgressState(speed=speed)
         self._base = 0.0  # the run fraction before the current step's inner progress
         self._inner = False
+        self._plan = Plan()
+        self._at = -1  # index of the current step in the plan
+        self._solve_at = -1  # index of the current method in the plan's methods
+
+    def time_left_s(self, now: float | None) -> float | None:
+        return self.state.time_left_s(now, self.wall())
 
     def __call__(self, record: rec.Record) -> None:
         with self._lock:
-            s = self.state
-            fraction, step = s.fraction, s.step
-            match record:
-                case rec.RunStarted():
-                    self.state = ProgressState(True, 0.0, "starting", record.t_s, record.t_s)
-                    self._base, self._inner = 0.0, False
-                    return
-                case rec.StepStarted(name=name, fraction=f):
-                    step, self._inner = name, False
-                    fraction = max(fraction, f) if f is not None else fraction
-                case rec.LogLine(fraction=f) if f is not None:
-                    fraction, self._inner = max(fraction, f), False
-                case rec.Progress(message=message, fraction=f):
-                    if not self._inner:
-                        self._base, self._inner = fraction, True
-                    step = message
-                    if f is not None:
-                        fraction = max(fraction, self._base + (1.0 - self._base) * f)
-                case rec.RunEnded(status=status):
-                    self.state = ProgressState(False, 1.0 if status == "finished" else
-                                               fraction, step, s.started_t, record.t_s,
-                                               status)
-                    return
-                case _:
-                    return
-            self.state = ProgressState(True, min(fraction, 1.0), step, s.started_t,
-                                       record.t_s)
+            self._on(record)
+
+    def _on(self, record: rec.Record) -> None:
+        s = self.state
+        fraction, step = s.fraction, s.step
+        match record:
+            case rec.RunStarted():
+                self.state = ProgressState(True, 0.0, "starting", record.t_s, record.t_s,
+                                           speed=self.speed)
+                self._base, self._inner = 0.0, False
+                self._plan, self._at, self._solve_at = Plan(), -1, -1
+                return
+            case rec.RunPlanned(plan=plan):
+                self._plan, self._at = plan, -1
+                self.state = replace(s, planned=True, motion_after_s=plan.motion_s,
+                                     step_started_t=None)
+                return
+            case rec.StepStarted(name=name, fraction=f):
+                step, self._inner = name, False
+                fraction = max(fraction, f) if f is not None else fraction
+                s = self._follow_plan(s, name, record.t_s)
+            case rec.Prompted(message=message):
+                s = replace(s, step_started_t=None)  # a step is done when a prompt comes
+                step = f"asked: {message}"
+            case rec.LogLine(fraction=f) if f is not None:
+                fraction, self._inner = max(fraction, f), False
+            case rec.Progress(message=message, fraction=f):
+                if not self._inner:
+                    self._base, self._inner = fraction, True
+                step = message
+                if f is not None:
+                    fraction = max(fraction, self._base + (1.0 - self._base) * f)
+                if record.method is not None:
+                    s = self._follow_solve(s, record.method, record.method_fraction or 0.0)
+            case rec.RunEnded(status=status):
+                self.state = replace(s, running=False, fraction=1.0 if status == "finished"
+                                     else fraction, last_t=record.t_s, ended=status)
+                return
+            case _:
+                return
+        self.state = replace(s, running=True, fraction=min(fraction, 1.0), step=step,
+                             last_t=record.t_s)
+
+    def _follow_plan(self, s: ProgressState, name: str, t: float) -> ProgressState:
+        """The plan's step of this name (the current one again: a retry; else the next
+        one of that name); a step the plan does not have (homing) leaves it where it is."""
+        steps = self._plan.steps
+        if not (0 <= self._at < len(steps) and steps[self._at].name == name):
+            found = next((j for j in range(self._at + 1, len(steps))
+                          if steps[j].name == name), None)
+            if found is None:
+                return replace(s, step_started_t=None,
+                               motion_after_s=sum(p.duration_s for p in
+                                                  steps[self._at + 1:]))
+            self._at = found
+        return replace(s, step_planned_s=steps[self._at].duration_s, step_started_t=t,
+                       motion_after_s=sum(p.duration_s for p in steps[self._at + 1:]),
+                       solve=None)
+
+    def _follow_solve(self, s: ProgressState, method: str, f: float) -> ProgressState:
+        wall = self.wall()
+        solves = self._plan.solves
+        cur = s.solve
+        if cur is not None and cur.method == method and f >= cur.fraction:
+            return replace(s, step_started_t=None,
+                           solve=replace(cur, fraction=f, last_wall=wall))
+        finished = cur.finished if cur is not None else ()
+        if cur is not None:  # the previous method ended (its last record was its end)
+            finished = (*finished, Finished(cur.method, cur.iterations,
+                                            cur.last_wall - cur.started_wall))
+        found = next((j for j in range(self._solve_at + 1, len(solves))
+                      if solves[j].method == method), None)
+        iterations = None
+        if found is not None:
+            self._solve_at, iterations = found, solves[found].iterations
+        to_come = solves[self._solve_at + 1:] if self._solve_at >= 0 else ()
+        return replace(s, step_started_t=None, solve=SolveState(
+            method, iterations, f, wall, wall, tuple(to_come), finished))
 
 
 def format_duration(seconds: float | None) -> str:
@@ -84,24 +247,29 @@ def format_duration(seconds: float | None) -> str:
 
 
 class ProgressPanel(Horizontal):
-    """The bar, the percentage and the time left on one line, the step on the next."""
+    """The bar, the percentage, the time left and the step, on one line (the step cut
+    with an ellipsis where the line ends)."""
 
     DEFAULT_CSS = """
     ProgressPanel { height: 1; width: 1fr; }
-    ProgressPanel ProgressBar { width: 24; }
-    ProgressPanel #progress-text { width: 1fr; height: 1; }
+    ProgressPanel ProgressBar { width: auto; }
+    ProgressPanel ProgressBar Bar { width: 14; }
+    ProgressPanel #progress-text { width: 1fr; height: 1; text-wrap: nowrap;
+                                   text-overflow: ellipsis; }
     """
 
     def compose(self) -> ComposeResult:
         yield ProgressBar(total=100, show_eta=False, show_percentage=True, id="progress")
         yield Static("", id="progress-text", markup=False)
 
-    def show(self, state: ProgressState, now: float | None) -> None:
+    def show(self, state: ProgressState, now: float | None, wall: float | None = None
+             ) -> None:
         self.query_one(ProgressBar).update(progress=100.0 * state.fraction)
         if state.ended:
             text = Text(f" {state.ended} · {state.step}")
         elif state.running:
-            text = Text(f" {format_duration(state.time_left_s(now))} left · {state.step}")
+            left = format_duration(state.time_left_s(now, wall))
+            text = Text(f" {left} left · {state.step}")
         else:
             text = Text(" no run")
         text.no_wrap, text.overflow = True, "ellipsis"

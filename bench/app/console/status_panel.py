@@ -1,9 +1,10 @@
 """The status panel: the table and the sub as the bench's own connections last saw them.
 
-Four lines that fit 80 columns.  Each line ends with the age of its values (bench clock
-time since they were read); a line not updated for ``STALE_S`` is drawn dim, so a frozen
-value never looks live.  All text is built as ``rich.text.Text`` (never markup), so a
-device's message with square brackets shows as it is.
+Four lines that fit 80 columns (on a wider screen, its width: the ages stay at its edge).
+Each line ends with the age of its values (bench clock time since they were read); a line
+not updated for ``STALE_S`` is drawn dim, so a frozen value never looks live.  All text is
+built as ``rich.text.Text`` (never markup), so a device's message with square brackets
+shows as it is.
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ def _vec(v: tuple[float, float, float], fmt: str) -> str:
     return " ".join(format(x, fmt) for x in v)
 
 
-def render_state(s: BenchState, now: float) -> Text:
-    """The panel's four lines for one snapshot at bench time ``now``."""
+def render_state(s: BenchState, now: float, width: int = 80) -> Text:
+    """The panel's four lines for one snapshot at bench time ``now``, ``width`` columns
+    wide (the ages at the right edge)."""
     out = Text(no_wrap=True, overflow="ellipsis")
     table_age, table_stale = _age(s.table_t, now)
     line = Text()
@@ -63,11 +65,11 @@ def render_state(s: BenchState, now: float) -> Text:
         _flag(line, "INTERLOCK" if st.interlock_open else "ilock ok", st.interlock_open, BAD,
               OK)
         _flag(line, "MOVING" if st.moving else "at rest", st.moving, WARN, "dim")
-    _pad_age(line, table_age, table_stale, out)
+    _pad_age(line, table_age, table_stale, out, width)
     line = Text("  ")
     if st is not None:
         line.append(_axis("outer", st.outer) + "   " + _axis("inner", st.inner))
-    _pad_age(line, table_age, table_stale, out)
+    _pad_age(line, table_age, table_stale, out, width)
 
     sample_age, sample_stale = _age(s.sample_t, now)
     line = Text()
@@ -86,7 +88,7 @@ def render_state(s: BenchState, now: float) -> Text:
     sample = s.sample
     if sample is not None:
         line.append(f"G {_vec(sample.g_ms2, '+.2f')} B {_vec(sample.m_uT, '+.1f')}")
-    _pad_age(line, sample_age, sample_stale, out, dim_from=head)
+    _pad_age(line, sample_age, sample_stale, out, width, dim_from=head)
     link_age, link_stale = _age(s.link_t, now)
     line = Text("  ")
     if sample is not None:
@@ -102,7 +104,7 @@ def render_state(s: BenchState, now: float) -> Text:
         rejected["dup"] = n.get("duplicates", 0)
         line.append("rej " + " ".join(f"{k} {v}" for k, v in rejected.items()),
                     style=WARN if any(rejected.values()) else "")
-    _pad_age(line, link_age, link_stale, out)
+    _pad_age(line, link_age, link_stale, out, width)
     return out
 
 
@@ -132,4 +134,5 @@ class StatusPanel(Static):
 
     def show(self, state: BenchState, now: float | None) -> None:
         self.redraws += 1
-        self.update(render_state(state, state.now if now is None else now))
+        width = max(80, self.size.width)  # 80 until laid out; the screen's width after
+        self.update(render_state(state, state.now if now is None else now, width))
