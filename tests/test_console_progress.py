@@ -78,17 +78,24 @@ def test_solving_time_left_from_iterations_done_and_the_methods_done() -> None:
     assert model.state.time_left_s(5.0, wall.t) == pytest.approx(7.5)  # 15 s at ×2
     model(progress("pso", 0.0, 0.0))
     assert model.state.time_left_s(20.0, wall.t) is None  # nothing to estimate from yet
+    wall.t += 1.0  # screening and the local fit, then the search's first call
+    model(progress("pso", 0.1, 0.1 / 3))
     wall.t += 4.0
     model(progress("pso", 0.5, 1 / 6))
-    # pso: 4 s more; so: 100 iterations at twice pso's cost, at pso's 0.08 s: 16 s
-    assert model.time_left_s(20.0) == pytest.approx(4.0 + 16.0)
-    wall.t += 4.0
-    model(progress("pso", 1.0, 1 / 3))
-    model(progress("so", 0.0, 1 / 3))
+    # pso: 0.1 s an iteration, 5 s more; so: 200 units (an iteration costs two) at 0.1 s;
+    # lm: nothing to go by, not counted
+    assert model.time_left_s(20.0) == pytest.approx(5.0 + 20.0)
     wall.t += 5.0
-    assert model.time_left_s(20.0) == pytest.approx(16.0 - 5.0)  # lm: no estimate yet
+    model(progress("pso", 1.0, 1 / 3))  # the search's last call
+    wall.t += 1.0
+    model(progress("pso", 1.0, 1 / 3))  # the method's end
+    model(progress("so", 0.0, 1 / 3))
+    # pso: its search began at its start (10 % in 1 s), 1 s of checks after it
+    wall.t += 1.0
+    assert model.time_left_s(20.0) == pytest.approx(20.0 + 1.0)
+    wall.t += 1.0
     model(progress("so", 0.25, 5 / 12))
-    assert model.time_left_s(20.0) == pytest.approx(15.0)  # 5 s for a quarter
+    assert model.time_left_s(20.0) == pytest.approx(0.75 * 20.0 + 1.0)
     assert model.state.step == "solving with so" and model.state.fraction > 1 / 3
 
 

@@ -12,11 +12,12 @@ The time left comes from what the run still has to do:
   run-clock time; with ``speed`` (the simulated bench's speed; 1 on hardware) it is divided
   down to wall seconds, and in lock-step (``speed`` None, the clock has no speed) it stays
   in run-clock seconds. The operator's answers and homing are not in the plan.
-* solving: the current method's wall time so far over the fraction of its iterations done,
-  plus the methods still to come, each estimated from the methods done (per iteration for
-  the population methods, as a mean for the others; an iteration of ``so`` costs two of
-  ``pso`` or ``iso``) or from the current method's rate. Wall time, because solving does
-  not move the bench's clock in lock-step.
+* solving: the current search's wall time since its first iteration call over the
+  fraction of its iterations done since, plus the methods still to come, each estimated
+  from the methods done (their searches per iteration, an iteration of ``so`` costing two
+  of ``pso`` or ``iso``; the work around a search, screening and the checks, as measured
+  on those; lm and auto as those done) or from the current search's rate. Wall time,
+  because solving does not move the bench's clock in lock-step.
 
 A run without a plan falls back to the elapsed run-clock time scaled by what is left.
 """
@@ -43,12 +44,15 @@ WORK = {"pso": 1.0, "iso": 1.0, "so": 2.0}  # objective calls per iteration, per
 class Finished:
     method: str
     iterations: int | None
-    seconds: float  # wall
+    seconds: float  # wall, start to end
+    search_s: float | None = None  # of which the population search (first to last call)
+    before_s: float = 0.0  # before the search's first call (screening, the local fit)
 
 
 @dataclass(frozen=True)
 class SolveState:
-    """The method being solved: its fraction of iterations and when it started (wall)."""
+    """The method being solved: its fraction of iterations and the wall times of its
+    start, its search's first iteration call and its search's end."""
 
     method: str
     iterations: int | None
@@ -57,41 +61,89 @@ class SolveState:
     last_wall: float
     to_come: tuple[PlannedSolve, ...] = ()
     finished: tuple[Finished, ...] = ()
+    first_wall: float | None = None  # the first call with iterations done
+    first_fraction: float = 0.0
+    search_end_wall: float | None = None
+
+    def ended(self) -> Finished:
+        search = None
+        if self.first_wall is not None and self.search_end_wall is not None and \
+                self.first_fraction < 1.0:
+            search = (self.search_end_wall - self.first_wall) / (1.0 - self.first_fraction)
+        before = 0.0  # the search's iterations before its first call were not overhead
+        if self.first_wall is not None:
+            before = max(0.0, self.first_wall - self.started_wall
+                         - self.first_fraction * (search or 0.0))
+        return Finished(self.method, self.iterations, self.last_wall - self.started_wall,
+                        search, before)
 
     def seconds_left(self, wall: float | None) -> float | None:
-        elapsed = max(0.0, (self.last_wall if wall is None else wall) - self.started_wall)
-        per_unit = _per_unit(self.finished)
-        now_rate = None
-        if self.fraction > 0 and self.method in WORK and self.iterations:
-            now_rate = elapsed / (self.fraction * self.iterations * WORK[self.method])
-        if per_unit is None:
-            per_unit = now_rate
-        if self.fraction > 0:
-            current: float | None = elapsed * (1.0 - self.fraction) / self.fraction
-        else:
-            estimate = _estimate(PlannedSolve(self.method, self.iterations), self.finished,
-                                 per_unit)
-            current = None if estimate is None else max(0.0, estimate - elapsed)
-        later = [_estimate(s, self.finished, per_unit) for s in self.to_come]
+        """The current method's time left plus the methods' to come (None: no basis)."""
+        wall = self.last_wall if wall is None else wall
+        done = self.finished
+        rate = _per_unit(done)  # wall seconds per iteration × cost
+        units = _units(self.method, self.iterations)
+        searching = self.first_wall is not None and self.search_end_wall is None
+        own = None  # this search's own rate, from its first call to its last
+        if self.first_wall is not None and self.fraction > self.first_fraction and units:
+            end = self.search_end_wall if self.search_end_wall is not None else self.last_wall
+            own = (end - self.first_wall) / ((self.fraction - self.first_fraction) * units)
+            rate = own if rate is None else rate
+        before, after = _overheads(done)
+        if self.search_end_wall is not None or units is None:  # after the search, or lm
+            if units is None and self.fraction < 1.0:
+                estimate = _estimate(PlannedSolve(self.method), done, rate)
+                current = None if estimate is None else \
+                    max(0.0, estimate - (wall - self.started_wall))
+            else:
+                end = self.search_end_wall if self.search_end_wall is not None else wall
+                current = max(0.0, after - (wall - end))
+        elif searching:
+            per = own if own is not None else rate
+            current = None if per is None else per * units * (1.0 - self.fraction) + after
+            if own is not None:  # count down between the calls
+                current = max(0.0, current - (wall - self.last_wall))
+        else:  # not searching yet
+            current = None if rate is None else \
+                max(0.0, before - (wall - self.started_wall)) + rate * units + after
+        later = [_estimate(s, done, rate) for s in self.to_come]
         if current is None and all(x is None for x in later):
             return None
         return (current or 0.0) + sum(x for x in later if x is not None)
 
 
+def _units(method: str, iterations: int | None) -> float | None:
+    return iterations * WORK[method] if method in WORK and iterations else None
+
+
 def _per_unit(finished: tuple[Finished, ...]) -> float | None:
-    """Wall seconds per (iteration × cost) of the population methods done."""
-    done = [(f.seconds, f.iterations * WORK[f.method]) for f in finished
-            if f.method in WORK and f.iterations]
-    units = sum(u for _, u in done)
-    return sum(s for s, _ in done) / units if units else None
+    """Wall seconds per (iteration × cost) of the population searches done."""
+    done = [(f.search_s, _units(f.method, f.iterations)) for f in finished
+            if f.search_s is not None and _units(f.method, f.iterations)]
+    units = sum(u for _, u in done if u)
+    return sum(s for s, _ in done if s is not None) / units if units else None
+
+
+def _overheads(finished: tuple[Finished, ...]) -> tuple[float, float]:
+    """Mean wall seconds before and after a population search (0 before one is done)."""
+    done = [f for f in finished if f.search_s is not None]
+    if not done:
+        return 0.0, 0.0
+    before = sum(f.before_s for f in done) / len(done)
+    after = sum(f.seconds - f.before_s - (f.search_s or 0.0) for f in done) / len(done)
+    return before, max(0.0, after)
 
 
 def _estimate(solve: PlannedSolve, finished: tuple[Finished, ...],
               per_unit: float | None) -> float | None:
-    if solve.method in WORK and solve.iterations:
-        return None if per_unit is None else per_unit * solve.iterations * WORK[solve.method]
+    """A method to come: overheads plus its iterations at the searches' rate; a method
+    without a search (lm, auto) as those done (a search says nothing about it)."""
+    before, after = _overheads(finished)
+    units = _units(solve.method, solve.iterations)
+    if units:
+        return None if per_unit is None else before + per_unit * units + after
     others = [f.seconds for f in finished if f.method not in WORK]
-    return sum(others) / len(others) if others else None
+    return sum(others) / len(others) if others else None  # lm's time is its own
 
 
 @dataclass(frozen=True)
@@ -223,12 +275,15 @@ class ProgressModel:
         solves = self._plan.solves
         cur = s.solve
         if cur is not None and cur.method == method and f >= cur.fraction:
-            return replace(s, step_started_t=None,
-                           solve=replace(cur, fraction=f, last_wall=wall))
+            more: dict = {"fraction": f, "last_wall": wall}
+            if f > 0.0 and cur.first_wall is None and f < 1.0:
+                more.update(first_wall=wall, first_fraction=f)
+            if f >= 1.0 and cur.search_end_wall is None and cur.first_wall is not None:
+                more["search_end_wall"] = wall
+            return replace(s, step_started_t=None, solve=replace(cur, **more))
         finished = cur.finished if cur is not None else ()
         if cur is not None:  # the previous method ended (its last record was its end)
-            finished = (*finished, Finished(cur.method, cur.iterations,
-                                            cur.last_wall - cur.started_wall))
+            finished = (*finished, cur.ended())
         found = next((j for j in range(self._solve_at + 1, len(solves))
                       if solves[j].method == method), None)
         iterations = None
