@@ -32,6 +32,9 @@ class PlannedSolve:
 class Plan:
     steps: tuple[PlannedStep, ...] = ()
     solves: tuple[PlannedSolve, ...] = ()
+    # the run's fraction (as the procedure's own steps count it) when the steps are done:
+    # a display moves its bar through the steps by their planned time up to there
+    acquisition_fraction: float = 1.0
 
     @property
     def motion_s(self) -> float:

@@ -40,9 +40,10 @@ class AzimuthSweep(Procedure):
     def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
         p = Planner()
         p.prepare(0.0)
-        for i in range(params["magnet_positions"]):
+        n = params["magnet_positions"]
+        for i in range(n):
             p.revolution(f"rev {i + 1}", params["rate_deg_s"])
-        return p.plan(params["methods"], params["iterations"])
+        return p.plan(params["methods"], params["iterations"], n / (n + 1))
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = params["methods"]

@@ -103,10 +103,11 @@ class Planner:
         self.add(revolution_step(segment, rate_deg_s), move_time(360.0, rate_deg_s,
                                                                  OUTER_ACCEL))
 
-    def plan(self, methods: Sequence[str] = (), iterations: int = 0) -> Plan:
+    def plan(self, methods: Sequence[str] = (), iterations: int = 0,
+             acquisition_fraction: float = 1.0) -> Plan:
         return Plan(tuple(self.steps), tuple(
             PlannedSolve(m, iterations if m in POPULATION_METHODS else None)
-            for m in methods))
+            for m in methods), acquisition_fraction)
 
 
 def revolution(ctx: RunContext, segment: str, rate_deg_s: float,

@@ -37,7 +37,7 @@ class DrillingSim(Procedure):
         wanted = int(round(params["duration_s"] * rate_hz))
         p.add(f"record {params['duration_s']:g} s at rate", wanted / rate_hz)
         p.add("spin down", spin)
-        return p.plan(params["methods"], params["iterations"])
+        return p.plan(params["methods"], params["iterations"], 0.85)
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = params["methods"]

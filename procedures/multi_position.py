@@ -76,7 +76,8 @@ class MultiPosition(Procedure):
             p.tilt(tilt)
             p.revolution(f"roll {roll:g} tilt {tilt:g}", params["rate_deg_s"])
         p.tilt(0.0)
-        return p.plan(self._methods(params), params["iterations"])
+        return p.plan(self._methods(params), params["iterations"],
+                      len(attitudes) / (len(attitudes) + 1))
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = self._methods(params)

@@ -76,6 +76,7 @@ def test_solving_time_left_from_iterations_done_and_the_methods_done() -> None:
     model(rec.RunPlanned("R", 0.0, plan))
     model(rec.StepStarted("R", 0.0, "turn", 1, 0.0))
     assert model.state.time_left_s(5.0, wall.t) == pytest.approx(7.5)  # 15 s at ×2
+    assert model.state.shown_fraction(5.0) == pytest.approx(0.25)  # the bar moves on too
     model(progress("pso", 0.0, 0.0))
     assert model.state.time_left_s(20.0, wall.t) is None  # nothing to estimate from yet
     wall.t += 1.0  # screening and the local fit, then the search's first call

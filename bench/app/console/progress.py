@@ -160,6 +160,8 @@ class ProgressState:
     step_started_t: float | None = None  # None: the current step is done (or not planned)
     solve: SolveState | None = None
     speed: float | None = None  # run-clock seconds per wall second; None: lock-step
+    motion_total_s: float = 0.0  # the plan's
+    acquisition_fraction: float = 1.0  # the plan's: the run's fraction at its end
 
     def motion_left_s(self, now: float | None) -> float:
         """Planned motion still to come, in run-clock seconds."""
@@ -168,6 +170,15 @@ class ProgressState:
             t = now if now is not None else self.last_t or 0.0
             left += max(0.0, self.step_planned_s - (t - self.step_started_t))
         return left
+
+    def shown_fraction(self, now: float | None) -> float:
+        """The fraction, moved on through the planned steps by their planned time (a
+        procedure counts a whole revolution as one step)."""
+        if not (self.running and self.planned and self.motion_total_s > 0) or \
+                self.solve is not None:
+            return self.fraction
+        done = 1.0 - self.motion_left_s(now) / self.motion_total_s
+        return max(self.fraction, min(1.0, self.acquisition_fraction * done))
 
     def time_left_s(self, now: float | None, wall: float | None = None) -> float | None:
         """Seconds left (see the module's docstring); ``now`` is the run clock's time,
@@ -226,7 +237,8 @@ class ProgressModel:
             case rec.RunPlanned(plan=plan):
                 self._plan, self._at = plan, -1
                 self.state = replace(s, planned=True, motion_after_s=plan.motion_s,
-                                     step_started_t=None)
+                                     step_started_t=None, motion_total_s=plan.motion_s,
+                                     acquisition_fraction=plan.acquisition_fraction)
                 return
             case rec.StepStarted(name=name, fraction=f):
                 step, self._inner = name, False
@@ -313,13 +325,21 @@ class ProgressPanel(Horizontal):
                                    text-overflow: ellipsis; }
     """
 
+    def __init__(self, **kwargs: str) -> None:
+        super().__init__(**kwargs)  # type: ignore[arg-type]
+        self._run: float | None = None
+        self._shown = 0.0
+
     def compose(self) -> ComposeResult:
         yield ProgressBar(total=100, show_eta=False, show_percentage=True, id="progress")
         yield Static("", id="progress-text", markup=False)
 
     def show(self, state: ProgressState, now: float | None, wall: float | None = None
              ) -> None:
-        self.query_one(ProgressBar).update(progress=100.0 * state.fraction)
+        if state.started_t != self._run:  # a new run: the bar may start again
+            self._run, self._shown = state.started_t, 0.0
+        self._shown = max(self._shown, state.shown_fraction(now))  # it never goes back
+        self.query_one(ProgressBar).update(progress=100.0 * self._shown)
         if state.ended:
             text = Text(f" {state.ended} · {state.step}")
         elif state.running:
