@@ -343,3 +343,23 @@ def test_hardware_errors_are_shown_whole_with_their_brackets(tmp_path: Path) -> 
             assert "[turntable] in the configuration" in text
 
     scenario(run, 60)
+
+
+def test_a_refused_value_stays_readable_in_its_focused_field(tmp_path: Path) -> None:
+    """Textual's own style for a focused invalid Input (a tall border) hid the text of a
+    one-line field: seen under tmux, the form's style now wins."""
+    async def run() -> None:
+        app = make_app(tmp_path, autostart=False)
+        async with app.run_test(size=(80, 24)) as pilot:
+            form = main(app, "#launcher")
+            form.select("azimuth-sweep")
+            await pilot.pause()
+            field = main(app, "#param-magnet_positions", Input)
+            field.focus()
+            form.set_value("magnet_positions", "30")
+            await pilot.pause()
+            assert field.has_class("-invalid") and app.focused is field
+            assert field.region.height == 1 and field.styles.border_top[0] in ("", "none")
+            assert "30" in str(field.render_line(0).text)
+
+    scenario(run, 60)

@@ -40,7 +40,7 @@ class Watch:
 ])
 def test_the_plan_names_the_runs_steps_and_predicts_their_time(bench, store, name: str,
                                                                 overrides: tuple) -> None:
-    model = ProgressModel(speed=None)
+    model = ProgressModel()  # lock-step: device and run clock are one
     watch = Watch(model)
     summary = run(bench, store, name, *overrides, subscribers=[model, watch])
     assert summary.status == "finished", summary.outcome
@@ -75,8 +75,9 @@ def test_solving_time_left_from_iterations_done_and_the_methods_done() -> None:
     model(rec.RunStarted("R", 0.0, "p", "1", {}, "s", "op", {}, {}, "v"))
     model(rec.RunPlanned("R", 0.0, plan))
     model(rec.StepStarted("R", 0.0, "turn", 1, 0.0))
-    assert model.state.time_left_s(5.0, wall.t) == pytest.approx(7.5)  # 15 s at ×2
-    assert model.state.shown_fraction(5.0) == pytest.approx(0.25)  # the bar moves on too
+    # the simulator at ×2: 20 s of its motion take 10 s of the host's clock
+    assert model.state.time_left_s(5.0, wall.t) == pytest.approx(5.0)
+    assert model.state.shown_fraction(5.0) == pytest.approx(0.5)  # the bar moves on too
     model(progress("pso", 0.0, 0.0))
     assert model.state.time_left_s(20.0, wall.t) is None  # nothing to estimate from yet
     wall.t += 1.0  # screening and the local fit, then the search's first call

@@ -75,7 +75,7 @@ def fixed_run_state(app: MagbenchConsole) -> None:
     app.progress.state = ProgressState(
         running=True, fraction=0.42, step="roll 0 tilt 45: one revolution at 30°/s",
         started_t=0.0, last_t=NOW, planned=True, motion_after_s=96.5, step_planned_s=12.5,
-        step_started_t=NOW - 4.5, speed=1.0)
+        step_started_t=NOW - 4.5)
     app.say("running multi-position — F9 stops the table at any time")
     for field in app.query(Input):
         field.cursor_blink = False

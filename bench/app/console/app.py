@@ -104,9 +104,9 @@ class MagbenchConsole(App):
         self.autostart = autostart
         self.report_dir = report_dir or Path.cwd()
         self.stop_signal = threading.Event()
-        # the time left in wall seconds: the run clock divided by the simulation's speed
-        # (1 on hardware); in lock-step the clock has no speed, so run-clock seconds
-        self.progress = ProgressModel(speed=None if lockstep else speed if sim else 1.0)
+        # the simulator runs ``speed`` times faster than the host's (wall) clock, except in
+        # lock-step, where they share one clock: the plan's device seconds become the host's
+        self.progress = ProgressModel(speed=speed if sim and not lockstep else 1.0)
         self.plot_feed = PlotFeed()
         self.last_summary: RunSummary | None = None
         self.stop_sent_at: float | None = None  # bench clock time of the last STOP ALL

@@ -54,7 +54,8 @@ class LauncherForm(Vertical):
     LauncherForm Input, LauncherForm Input:focus { height: 1; border: none; padding: 0;
                                                    width: 1fr; }
     LauncherForm Input:focus { background: $accent 40%; }
-    LauncherForm Input.-invalid { background: $error 30%; }
+    LauncherForm Input.-invalid, LauncherForm Input.-invalid:focus {
+        background: $error 30%; border: none; height: 1; }
     LauncherForm #fields { height: 1fr; }
     LauncherForm #field-help { height: 3; color: $text-muted; }
     """

@@ -8,10 +8,12 @@ The time left comes from what the run still has to do:
 
 * acquisition: the procedure's plan (``RunPlanned``: each step's planned duration) from the
   current step on: what is left of the current step (its planned duration less the run
-  clock's time since it started; a prompt ends it) plus the planned steps after it. That is
-  run-clock time; with ``speed`` (the simulated bench's speed; 1 on hardware) it is divided
-  down to wall seconds, and in lock-step (``speed`` None, the clock has no speed) it stays
-  in run-clock seconds. The operator's answers and homing are not in the plan.
+  clock's time since it started; a prompt ends it) plus the planned steps after it. The
+  plan is in the devices' time; ``speed`` turns it into the run clock's: the simulated
+  bench runs ``--speed`` times faster than the host's clock, which is the wall clock, so
+  the planned seconds are divided by it; on hardware and in lock-step (host and simulator
+  share one clock) it is 1. The time left is then run-clock seconds: wall seconds, but
+  simulated seconds in lock-step. The operator's answers and homing are not in the plan.
 * solving: the current search's wall time since its first iteration call over the
   fraction of its iterations done since, plus the methods still to come, each estimated
   from the methods done (their searches per iteration, an iteration of ``so`` costing two
@@ -159,7 +161,6 @@ class ProgressState:
     step_planned_s: float = 0.0  # the current step's planned duration
     step_started_t: float | None = None  # None: the current step is done (or not planned)
     solve: SolveState | None = None
-    speed: float | None = None  # run-clock seconds per wall second; None: lock-step
     motion_total_s: float = 0.0  # the plan's
     acquisition_fraction: float = 1.0  # the plan's: the run's fraction at its end
 
@@ -187,7 +188,6 @@ class ProgressState:
             return None
         if self.planned:
             motion = self.motion_left_s(now)
-            motion = motion / self.speed if self.speed else motion
             solving = self.solve.seconds_left(wall) if self.solve is not None else None
             if self.solve is not None and solving is None:
                 return None  # solving and nothing to estimate it from yet
@@ -201,16 +201,16 @@ class ProgressState:
 class ProgressModel:
     """A run-record subscriber; the UI reads ``state`` on its tick.
 
-    ``speed``: how much faster than the wall clock the run clock goes (the simulated
-    bench's speed, 1 on hardware, None in lock-step); ``wall``: the wall clock, stamped on
-    each solver record as it arrives (a test gives its own).
+    ``speed``: device seconds per run-clock second (the simulated bench's ``--speed``; 1 on
+    hardware and in lock-step); ``wall``: the wall clock, stamped on each solver record as
+    it arrives (a test gives its own).
     """
 
-    def __init__(self, speed: float | None = 1.0,
+    def __init__(self, speed: float = 1.0,
                  wall: Callable[[], float] = time.monotonic) -> None:
         self._lock = threading.Lock()
         self.speed, self.wall = speed, wall
-        self.state = ProgressState(speed=speed)
+        self.state = ProgressState()
         self._base = 0.0  # the run fraction before the current step's inner progress
         self._inner = False
         self._plan = Plan()
@@ -229,13 +229,14 @@ class ProgressModel:
         fraction, step = s.fraction, s.step
         match record:
             case rec.RunStarted():
-                self.state = ProgressState(True, 0.0, "starting", record.t_s, record.t_s,
-                                           speed=self.speed)
+                self.state = ProgressState(True, 0.0, "starting", record.t_s, record.t_s)
                 self._base, self._inner = 0.0, False
                 self._plan, self._at, self._solve_at = Plan(), -1, -1
                 return
             case rec.RunPlanned(plan=plan):
-                self._plan, self._at = plan, -1
+                plan = replace(plan, steps=tuple(replace(p, duration_s=p.duration_s /
+                                                         self.speed) for p in plan.steps))
+                self._plan, self._at = plan, -1  # in run-clock seconds from here
                 self.state = replace(s, planned=True, motion_after_s=plan.motion_s,
                                      step_started_t=None, motion_total_s=plan.motion_s,
                                      acquisition_fraction=plan.acquisition_fraction)
