@@ -19,6 +19,16 @@ def test_move_time_is_trapezoidal_or_triangular() -> None:
     assert move_time(0.0, 30.0, 60.0) == 0.0
 
 
+@pytest.mark.parametrize("name", ["azimuth-sweep", "drilling-sim", "multi-position",
+                                  "verification", "noise-check"])
+def test_every_procedure_plans_its_defaults(name: str) -> None:
+    procedure = get_procedure(name)
+    plan = procedure.plan(procedure.resolve([]), 20)
+    assert plan is not None and plan.steps and plan.motion_s > 0
+    assert all(s.duration_s >= 0 for s in plan.steps)
+    assert 0 < plan.acquisition_fraction <= 1
+
+
 class Watch:
     """Subscribes after the model: at each step's start, the model's motion left."""
 
