@@ -8,7 +8,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +25,28 @@ from bench.store import Store
 FAST_SWEEP = {"magnet_positions": "1", "methods": "lm", "rate_deg_s": "30"}
 
 
+OPEN_APPS: list[MagbenchConsole] = []
+
+
 def make_app(tmp_path: Path, **kwargs: Any) -> MagbenchConsole:
     config = kwargs.pop("config", None) or BenchConfig(
         store=StoreConfig(path=str(tmp_path / "s.sqlite")))
-    return MagbenchConsole(config, sim=kwargs.pop("sim", True), lockstep=True,
-                           report_dir=tmp_path, **kwargs)
+    app = MagbenchConsole(config, sim=kwargs.pop("sim", True), lockstep=True,
+                          report_dir=tmp_path, **kwargs)
+    OPEN_APPS.append(app)
+    return app
+
+
+@pytest.fixture(autouse=True)
+def no_bench_outlives_its_test() -> Iterator[None]:
+    """A test that fails or times out mid-run may leave its console's lock-step bench
+    running, which would then take a core from every later test: end it here."""
+    yield
+    while OPEN_APPS:
+        app = OPEN_APPS.pop()
+        app.stop_signal.set()
+        app.session.stop_all()
+        app.session.close(timeout_s=30.0)
 
 
 async def wait_for(pilot: Any, condition: Callable[[], object], timeout_s: float = 60.0

@@ -13,6 +13,7 @@ from tests.test_console import (
     answer,
     dialog_open,
     make_app,
+    no_bench_outlives_its_test,  # noqa: F401 (an autouse fixture: ends a bench left running)
     scenario,
     start_sweep,
     wait_for,
