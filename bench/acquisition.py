@@ -191,6 +191,10 @@ class Acquisition:
             history, fits, current = list(self._history), dict(self._epoch_fits), self._epoch
         ready = np.array([final or now - s.host_time_s > MAX_WAIT_S for s in pending], bool)
         paired: list[tuple[Any, int]] = [(None, 0)] * len(pending)  # (pairing, index in it)
+        # when each was sampled, in host time: its arrival until the sub's clock fit says
+        # (a sample that waited in a buffer belongs to the segment of its sampling, not of
+        # its arrival: after a move, the frames sampled while the table still moved)
+        sampled = [s.host_time_s for s in pending]
         for epoch in sorted(set(epochs)):
             idx = [k for k, e in enumerate(epochs) if e == epoch]
             # ValueError: too few encoder polls or samples yet to pair with
@@ -198,11 +202,14 @@ class Acquisition:
                 fit = sub_clock_fit(history) if epoch == current else fits.get(epoch)
                 if fit is None:
                     continue
+                for k in idx:
+                    sampled[k] = min(sampled[k], float(fit.to_host(pending[k].device_time_s)))
                 p = pair([pending[k] for k in idx], self.recorder, sub_clock=fit)
                 for j, k in enumerate(idx):
                     paired[k] = (p, j)
                     ready[k] |= bool(p.valid[j])
-        out = [self._finish(s, *paired[k]) for k, s in enumerate(pending) if ready[k]]
+        out = [self._finish(s, *paired[k], sampled[k]) for k, s in enumerate(pending)
+               if ready[k]]
         if out:
             self._emit(out)
         with self._cond:
@@ -216,17 +223,17 @@ class Acquisition:
             self._drained_at = now
             self._cond.notify_all()
 
-    def _finish(self, s: Sample, paired: Any, k: int) -> Sample:
-        label = self._label(s)
+    def _finish(self, s: Sample, paired: Any, k: int, sampled_at: float) -> Sample:
+        label = self._label(sampled_at)
         if paired is None or not paired.valid[k]:
             return s._replace(segment=label)
         return s._replace(outer_deg=float(paired.outer_deg[k]),
                           inner_deg=float(paired.inner_deg[k]),
                           pair_bound_s=float(paired.time_uncertainty_s[k]), segment=label)
 
-    def _label(self, s: Sample) -> str | None:
+    def _label(self, sampled_at: float) -> str | None:
         times = [t for t, _ in self._switches]
-        return self._switches[bisect.bisect_right(times, s.host_time_s) - 1][1]
+        return self._switches[bisect.bisect_right(times, sampled_at) - 1][1]
 
     def _raise_if_failed(self) -> None:
         """Raise the acquisition's error; a recoverable one is raised once (the step that

@@ -581,6 +581,8 @@ class FakeSensorStream:
         self._seq = 0
         self._queue: deque[Sample] = deque()
         self._stalls: list[tuple[float, float]] = []
+        self._delays: list[tuple[float, float]] = []
+        self._held: list[Sample] = []
         self.stats = {"frames_good": 0, "samples": 0, "frames_lost": 0, "gaps": 0,
                       "starts": 0, "stops": 0}
         self.calls: list[tuple[float, str]] = []
@@ -602,6 +604,12 @@ class FakeSensorStream:
         with self._lock:
             start = self.clock.now() if from_s is None else from_s
             self._stalls.append((start, until_s))
+
+    def delay(self, from_s: float, until_s: float) -> None:
+        """Samples due in [from_s, until_s) wait in a buffer and arrive together at
+        ``until_s`` (stamped with that arrival as host time), as over a busy link."""
+        with self._lock:
+            self._delays.append((from_s, until_s))
 
     def unstall(self) -> None:
         """End every stall now (samples due from now on arrive)."""
@@ -630,6 +638,9 @@ class FakeSensorStream:
 
     def _produce(self, now: float) -> None:
         """Queue every sample due by ``now`` (lock held)."""
+        arrived = [s for s in self._held if s.host_time_s <= now + 1e-9]
+        self._held = [s for s in self._held if s.host_time_s > now + 1e-9]
+        self._queue.extend(arrived)
         lost = 0
         while self.streaming and self._due(self._k + 1) <= now + 1e-9:
             self._k += 1
@@ -642,7 +653,11 @@ class FakeSensorStream:
                 self.stats["gaps"] += 1
                 self.stats["frames_lost"] += lost
                 lost = 0
-            self._queue.append(self._sample(t))
+            held = next((b for a, b in self._delays if a <= t < b), None)
+            if held is None:
+                self._queue.append(self._sample(t))
+            else:
+                self._held.append(self._sample(t)._replace(host_time_s=held))
         if lost:
             self.stats["gaps"] += 1
             self.stats["frames_lost"] += lost

@@ -19,11 +19,12 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import when_recorded
-from fakes import TRUE_B, TRUE_K, FakeBench, fake_bench
+from fakes import SUB_CLOCK0_S, TRUE_B, TRUE_K, FakeBench, acting, fake_bench
 from pydantic import Field
 
 from bench import procedure
 from bench import records as rec
+from bench.acquisition import Acquisition
 from bench.app import runner
 from bench.app.operators import AutoOperator
 from bench.calibration.api import CalibrationResult
@@ -470,3 +471,26 @@ def test_outcomes_name_what_happened_not_the_exception_class() -> None:
     assert outcomes[2].startswith("device fault on inner")
     assert not any(name in text for text in outcomes
                    for name in ("MotionAborted", "StepFailed", "DeviceFault", "fault_reset()"))
+
+
+def test_a_sample_belongs_to_the_segment_of_its_sampling_not_of_its_arrival() -> None:
+    """Frames sampled before a segment starts but delivered after it (buffered on a busy
+    link, e.g. while the table still moved) stay out of it."""
+    fb = fake_bench(rate_hz=20)
+    out: list = []
+    with acting(fb.clock):
+        fb.sensor.delay(1.0, 3.0)  # sampled in [1 s, 3 s), all arrive at 3 s
+        acq = Acquisition(fb.sensor, fb.devices.recorder, 20, fb.clock)
+        acq.start(out.extend)
+        try:
+            fb.clock.sleep(2.0)
+            acq.set_segment("station")  # from 2 s: what is sampled from now on
+            acq.wait_samples("station", 40, 30.0)
+        finally:
+            acq.stop()
+            fb.stop_threads()
+    sampled = {s.seq: s.device_time_s - SUB_CLOCK0_S for s in out}
+    late = [s for s in out if 1.0 <= sampled[s.seq] < 1.99]
+    assert len(late) == 20 and all(s.host_time_s == 3.0 for s in late)  # they came late
+    assert all(s.segment is None for s in late)
+    assert all(s.segment == "station" for s in out if sampled[s.seq] > 2.01)
