@@ -171,6 +171,25 @@ class RunEnded(Record):
 Subscriber = Callable[[Record], None]
 
 
+def after_samples(n: int, action: Callable[[], object], segment: str | None = None
+                  ) -> Subscriber:
+    """A subscriber that runs ``action`` once, when ``n`` samples (of ``segment``, or of
+    any) were handed on: at a point of the run that lock-step makes exact (in the
+    acquisition's thread), for injecting a fault there."""
+    seen = 0
+    done = False
+
+    def on_record(record: Record) -> None:
+        nonlocal seen, done
+        if done or not isinstance(record, SampleBatch):
+            return
+        seen += sum(segment is None or s.segment == segment for s in record.samples)
+        if seen >= n:
+            done = True
+            action()
+    return on_record
+
+
 class RecordBus:
     """Hands each record to every subscriber, in order, under one lock.
 

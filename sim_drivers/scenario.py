@@ -129,15 +129,20 @@ class Scenario:
                              seed=self.seed)
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read a scenario file; a mistake in it raises one UserInputError naming the key."""
-    path = Path(path)
+def read_toml(path: Path) -> dict[str, Any]:
+    """A scenario file's TOML; a missing or invalid file is one UserInputError."""
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise UserInputError(f"{path}: no such scenario file") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserInputError(f"{path}: not valid TOML ({exc})") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read a scenario file; a mistake in it raises one UserInputError naming the key."""
+    path = Path(path)
+    doc = read_toml(path)
     try:
         _refuse_non_finite(doc, "")
         return scenario_from_dict(doc)

@@ -64,18 +64,7 @@ def run(bench: BenchHandles, store: Store, name: str, *overrides: str, operator:
 def when_recorded(segment: str, n: int, action: Callable[[], object]) -> rec.Subscriber:
     """A subscriber that runs ``action`` once ``n`` samples of ``segment`` were handed on
     (in the acquisition's thread, at a point of the run that lock-step makes exact)."""
-    seen = 0
-    done = False
-
-    def on_record(record: rec.Record) -> None:
-        nonlocal seen, done
-        if done or not isinstance(record, rec.SampleBatch):
-            return
-        seen += sum(s.segment == segment for s in record.samples)
-        if seen >= n:
-            done = True
-            action()
-    return on_record
+    return rec.after_samples(n, action, segment)
 
 
 def table_at_rest(bench: BenchHandles, timeout_s: float = 10.0) -> bool:

@@ -208,19 +208,10 @@ def _operator(simbench: Any) -> Any:
 def _injector(sensor: Any, inj: Injection) -> rec.Subscriber:
     """Puts CRC-valid frames the sub did not sample on the line once ``after_samples``
     samples were recorded (a point of the run lock-step makes exact)."""
-    seen = 0
-    done = False
-
-    def on_record(record: rec.Record) -> None:
-        nonlocal seen, done
-        if done or not isinstance(record, rec.SampleBatch):
-            return
-        seen += len(record.samples)
-        if seen >= inj.after_samples:
-            done = True
-            for i in range(inj.frames):
-                sensor.forge_data(inj.seq_offset + i, inj.t_offset_us, m_uT=inj.m_uT)
-    return on_record
+    def forge() -> None:
+        for i in range(inj.frames):
+            sensor.forge_data(inj.seq_offset + i, inj.t_offset_us, m_uT=inj.m_uT)
+    return rec.after_samples(inj.after_samples, forge)
 
 
 def _table_at_rest(bench: Any, timeout_s: float = 10.0) -> bool:

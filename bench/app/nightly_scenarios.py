@@ -22,7 +22,6 @@ the base seed, seed N of the campaign adds N to it.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -101,12 +100,9 @@ def load_dir(directory: Path, only: str | None = None) -> list[NightlyScenario]:
 
 def load(path: Path) -> NightlyScenario:
     """One nightly scenario file; a mistake raises one UserInputError naming the key."""
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserInputError(f"{path}: no such scenario file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserInputError(f"{path}: not valid TOML ({exc})") from None
+    from sim_drivers.scenario import read_toml
+
+    doc = read_toml(path)
     try:
         return _parse(path, doc)
     except KeyError as exc:
