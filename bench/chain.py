@@ -63,8 +63,8 @@ _JSON = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=Fa
 def content_digest(rows: Iterable[tuple[str, Sequence[Any]]]) -> str:
     """SHA-256 of rows given as (covered name, the row's values in COVERED_COLUMNS order):
     of the compact JSON array ``[[name, value, ...], ...]`` (one encoder call: the C
-    encoder does the work), BLOBs as hex and infinities as text (no record holds either
-    today, but an edited cell may)."""
+    encoder does the work), a BLOB as ``{"blob": hex}`` and an infinity as ``{"real":
+    "inf"}`` (no record holds either today, but an edited cell may)."""
     table = [[name, *row] for name, row in rows]
     try:
         text = _JSON.encode(table)
@@ -75,10 +75,11 @@ def content_digest(rows: Iterable[tuple[str, Sequence[Any]]]) -> str:
 
 
 def _plain(value: Any) -> Any:
+    """Tagged, so that no TEXT cell can stand for a BLOB or an infinity."""
     if isinstance(value, bytes):
-        return value.hex()
+        return {"blob": value.hex()}
     if isinstance(value, float) and not math.isfinite(value):
-        return repr(value)
+        return {"real": repr(value)}
     return value
 
 

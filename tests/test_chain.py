@@ -277,3 +277,11 @@ def test_kill_9_mid_run_is_unsealed_interrupted_with_its_chain_verified(path: Pa
     assert status.state == "unsealed"
     assert status.describe() == (f"unsealed (interrupted), chain verified up to record "
                                  f"{committed}")
+
+
+def test_a_blob_or_an_infinity_cannot_pass_for_text() -> None:
+    assert content_digest([("events", (1, "ab"))]) != content_digest([("events", (1, b"\xab"))])
+    assert content_digest([("events", (1, "inf"))]) != content_digest(
+        [("events", (1, float("inf")))])
+    assert content_digest([("events", (1, float("inf")))]) != content_digest(
+        [("events", (1, float("-inf")))])
