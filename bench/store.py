@@ -366,8 +366,10 @@ class Store:
         for name, (first, last) in covers.items():
             table, columns = COVERED_COLUMNS[name]
             owner = "id" if table == "runs" else "run_id"
-            cur = conn.execute(f"SELECT {columns} FROM {table} WHERE {owner} = ? AND id "
-                               "BETWEEN ? AND ? ORDER BY id", (run_id, first, last))
+            # by the rowid range; `+` keeps SQLite off the (run_id, …) index, which would
+            # scan every row of the run for each record
+            cur = conn.execute(f"SELECT {columns} FROM {table} WHERE id BETWEEN ? AND ? AND "
+                               f"+{owner} = ? ORDER BY id", (first, last, run_id))
             cur.row_factory = None
             for row in cur:
                 yield name, row
@@ -391,12 +393,18 @@ class Store:
         """Rows of the run that no record covers, counted per table (none when intact)."""
         ref, stray = self._ref(run), {}
         for table in WHOLLY_CHAINED:
-            ranges = [r.covers[table] for r in records if table in r.covers]
-            inside = " OR ".join("id BETWEEN ? AND ?" for _ in ranges) or "0"
-            [(n,)] = self._rows(f"SELECT count(*) FROM {table} WHERE run_id = ? AND NOT "
-                                f"({inside})", [ref.id, *(v for r in ranges for v in r)])
+            ids = np.array([i for (i,) in self._rows(
+                f"SELECT id FROM {table} WHERE run_id = ?", (ref.id,))], dtype=np.int64)
+            ranges = np.array([r.covers[table] for r in records if table in r.covers],
+                              dtype=np.int64).reshape(-1, 2)
+            ranges = ranges[np.argsort(ranges[:, 0], kind="stable")]
+            # the range that starts last at or before each id: it covers the id or none does
+            k = np.searchsorted(ranges[:, 0], ids, side="right") - 1
+            inside = (k >= 0) & (ids <= ranges[np.maximum(k, 0), 1]) if len(ranges) else \
+                np.zeros(ids.shape, bool)
+            n = int(ids.size - np.count_nonzero(inside))
             if n:
-                stray[table] = int(n)
+                stray[table] = n
         return stray
 
     def seal(self, run: RunKey) -> Seal | None:

@@ -285,3 +285,16 @@ def test_a_blob_or_an_infinity_cannot_pass_for_text() -> None:
         [("events", (1, float("inf")))])
     assert content_digest([("events", (1, float("inf")))]) != content_digest(
         [("events", (1, float("-inf")))])
+
+
+def test_a_long_run_of_many_commits_verifies(store: Store) -> None:
+    """More records than SQLite's expression depth (1000): the check of which rows are in
+    the chain once built one SQL expression over every record, and failed."""
+    from sim_drivers.datasets import full_attitude
+
+    ref = new_run(store)
+    for r in rows_of(full_attitude(n=1200).samples):  # one commit per sample
+        write(store, ref, [r])
+    store.finish_run(ref, "finished", "completed")
+    status = verify_run(store, ref)
+    assert (status.state, status.records, status.verified) == ("unsealed", 1202, 1202)
