@@ -20,6 +20,7 @@ import numpy as np
 
 from bench import __version__
 from bench.app import report_commands, store_commands
+from bench.app.key_commands import add_bench_key_options
 from bench.app.key_commands import add_parsers as add_key_parsers
 from bench.errors import DeviceUnavailable, StoreWriteError, Terminated, UserInputError
 from bench.ports import DeviceError
@@ -131,12 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--operator", default=None, help="operator name for the record")
     run.add_argument("--interactive", action="store_true",
                      help="with --sim: answer the prompts at the terminal yourself")
-    run.add_argument("--keys", type=Path, metavar="DIR",
-                     help="the keys folder whose bench key seals the run (default: keys/ "
-                          "beside the store)")
-    run.add_argument("--passphrase-file", type=Path, metavar="FILE",
-                     help="the bench key's passphrase (or MAGBENCH_KEY_PASSPHRASE; default: "
-                          "a prompt)")
+    add_bench_key_options(run, "the run")
     run.set_defaults(func=cmd_run)
 
     procs = sub.add_parser("procedures", help="the procedures and their parameters")
@@ -210,12 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="speed of the simulated bench")
     console.add_argument("--hardware", action="store_true",
                          help="start with the configured hardware instead of the simulator")
-    console.add_argument("--keys", type=Path, metavar="DIR",
-                         help="the keys folder whose bench key seals the runs (default: "
-                              "keys/ beside the store)")
-    console.add_argument("--passphrase-file", type=Path, metavar="FILE",
-                         help="the bench key's passphrase (or MAGBENCH_KEY_PASSPHRASE; "
-                              "default: a prompt before the console starts)")
+    add_bench_key_options(console, "the runs")
     console.set_defaults(func=cmd_console)
 
     demo = sub.add_parser("demo", help="the simulated bench: sweep, multi-position, verification")

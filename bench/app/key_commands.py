@@ -173,6 +173,17 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
 
 
+def add_bench_key_options(parser: argparse.ArgumentParser, sealed: str) -> None:
+    """``--keys`` and ``--passphrase-file`` of a command whose runs the bench key seals
+    (``bench_sealer`` reads them); ``sealed``: what it seals, for the help."""
+    parser.add_argument("--keys", type=Path, metavar="DIR",
+                        help=f"the keys folder whose bench key seals {sealed} (default: "
+                             "keys/ beside the store)")
+    parser.add_argument("--passphrase-file", type=Path, metavar="FILE",
+                        help=f"the bench key's passphrase (else ${KEY_ENV}, else a prompt "
+                             "before anything starts)")
+
+
 def _ca_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ca-passphrase-file", type=Path, metavar="FILE",
                         help=f"the lab CA's passphrase (else ${CA_ENV}, else a prompt)")
