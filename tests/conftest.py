@@ -65,15 +65,3 @@ def when_recorded(segment: str, n: int, action: Callable[[], object]) -> rec.Sub
     """A subscriber that runs ``action`` once ``n`` samples of ``segment`` were handed on
     (in the acquisition's thread, at a point of the run that lock-step makes exact)."""
     return rec.after_samples(n, action, segment)
-
-
-def table_at_rest(bench: BenchHandles, timeout_s: float = 10.0) -> bool:
-    """Read back from the simulator itself: both axes standing still (waiting on the
-    bench's clock, so that a lock-step simulation moves on meanwhile)."""
-    deadline = bench.clock.now() + timeout_s
-    while bench.clock.now() < deadline:
-        snap = bench.sim.motion.snapshot()
-        if not any(ax.moving for ax in (snap.outer, snap.inner)):
-            return True
-        bench.clock.sleep(0.02)
-    return False

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import run, table_at_rest, when_recorded
+from conftest import run, when_recorded
 
 from bench import survey
 from bench.app.operators import AutoOperator
-from bench.app.session import sim_operator
+from bench.app.session import sim_operator, table_at_rest
 from bench.calibration.params import apply
 from bench.errors import DeviceUnavailable
 

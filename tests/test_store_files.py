@@ -23,10 +23,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import run, table_at_rest, when_recorded
+from conftest import run, when_recorded
 
 import bench.store as store_module
 from bench.app import cli
+from bench.app.session import table_at_rest
 from bench.errors import StoreWriteError, UserInputError
 from bench.ports import Sample
 from bench.records import RunEnded, RunStarted

@@ -28,7 +28,7 @@ from bench import __version__
 from bench import records as rec
 from bench.app.nightly_scenarios import Check, Injection, NightlyScenario, load
 from bench.app.runner import execute_on
-from bench.app.session import open_bench, sim_operator
+from bench.app.session import open_bench, sim_operator, table_at_rest
 from bench.config import BenchConfig, StoreConfig
 from bench.store import Store
 
@@ -180,7 +180,7 @@ def _run(nsc: NightlyScenario, spec: CaseSpec, work: Path) -> dict[str, Any]:
         if stop.is_set():
             raise TimeoutError(f"the case ran longer than {spec.timeout_s:g} s and was "
                                "stopped")
-        at_rest = _table_at_rest(bench)
+        at_rest = table_at_rest(bench, poll_s=0.05)
         link = bench.sensor.link_stats()
         figures = _figures(store, summary, procedure.name, tap, scenario, link)
         figures["table_stopped"] = _figure("table_stopped", float(
@@ -212,18 +212,6 @@ def _injector(sensor: Any, inj: Injection) -> rec.Subscriber:
         for i in range(inj.frames):
             sensor.forge_data(inj.seq_offset + i, inj.t_offset_us, m_uT=inj.m_uT)
     return rec.after_samples(inj.after_samples, forge)
-
-
-def _table_at_rest(bench: Any, timeout_s: float = 10.0) -> bool:
-    """Both axes at rest in the simulator itself, waiting on the bench's clock (the device
-    watchdog may be what stops it after a lost link)."""
-    deadline = bench.clock.now() + timeout_s
-    while bench.clock.now() < deadline:
-        snap = bench.sim.motion.snapshot()
-        if not any(ax.moving for ax in (snap.outer, snap.inner)):
-            return True
-        bench.clock.sleep(0.05)
-    return False
 
 
 def _figure(name: str, value: float | None) -> dict[str, Any]:

@@ -169,3 +169,17 @@ def sim_operator(simbench: Any) -> AutoOperator:
 
     return AutoOperator({"move_magnet": move_magnet, "fix_magnet": fix_magnet,
                          "remove_magnet": remove_magnet, "reclamp": reclamp})
+
+
+def table_at_rest(bench: BenchHandles, timeout_s: float = 10.0, poll_s: float = 0.02
+                  ) -> bool:
+    """Read back from the simulator itself: both axes standing still within ``timeout_s``
+    (waiting on the bench's clock, so that a lock-step simulation moves on meanwhile, and
+    the device watchdog may be what stops it after a lost link)."""
+    deadline = bench.clock.now() + timeout_s
+    while bench.clock.now() < deadline:
+        snap = bench.sim.motion.snapshot()
+        if not any(ax.moving for ax in (snap.outer, snap.inner)):
+            return True
+        bench.clock.sleep(poll_s)
+    return False
