@@ -94,15 +94,14 @@ def amend(store: Store, number: str, *, reason: str, out: Path,
     _check_out(out)
     issued = issued or today()
     cert = Certificate.from_dict(old.document)
+    prefix = old.number.rsplit("-", 2)[0]  # the amendment keeps the original's series
     cert = dataclasses.replace(
-        cert, issued=issued, approval=Approval(), replaces=old.number, amendment=reason,
+        cert, number=store.next_certificate_number(prefix, int(issued[:4])), issued=issued,
+        approval=Approval(), replaces=old.number, amendment=reason,
         customer=customer.strip() if customer and customer.strip() else cert.customer,
         received=received.isoformat() if received else cert.received)
     budget = json.loads(store.certificate_file(number, f"{number}.uncertainty.json"))
     budget.pop("certificate", None)
-    prefix = old.number.rsplit("-", 2)[0]
-    cert = dataclasses.replace(cert, number=store.next_certificate_number(prefix,
-                                                                          int(issued[:4])))
     return _record(store, cert, budget, out, run_integrity(store, cert, trust)[0],
                    replaces=old.number, reason=reason)
 
