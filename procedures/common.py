@@ -36,8 +36,11 @@ class SolverParameters(Parameters):
 
 OUTER_ACCEL = 60.0  # deg/s², gentle for the sub and its cable
 POPULATION_METHODS = ("pso", "so", "iso")
-# positioning moves give no rate: the plan assumes the table's usual limits (the simulated
-# table's defaults); only the time left depends on them
+# The positioning profile (rate, acceleration) of every move between recordings: the
+# table's power-on limits.  Each move commands it: the device keeps RATE_LIMIT and
+# ACCEL_LIMIT from the last command, so a move that gave none would run at whatever the
+# previous step or run left (a 120°/s revolution at 60°/s², a 1146°/s spin), and the plan
+# (which assumes this profile) would be off by the difference.
 INNER_POSITIONING = (30.0, 60.0)  # deg/s, deg/s²
 OUTER_POSITIONING = (360.0, 720.0)
 
@@ -55,10 +58,16 @@ def set_tilt(ctx: RunContext, inner_deg: float) -> None:
     tt = ctx.turntable
 
     def tilt() -> None:
-        tt.move_to(Axis.INNER, inner_deg)
+        tt.move_to(Axis.INNER, inner_deg, *INNER_POSITIONING)
         tt.wait_in_position(Axis.INNER, ctx.timeout(abs(inner_deg) / 20.0 + 10.0))
 
     ctx.step(tilt_step(inner_deg), tilt)
+
+
+def move_outer(ctx: RunContext, angle_deg: float, timeout_s: float = 30.0) -> None:
+    """The outer axis to ``angle_deg`` the shortest way, at the positioning profile."""
+    ctx.turntable.move_to(Axis.OUTER, angle_deg, *OUTER_POSITIONING)
+    ctx.turntable.wait_in_position(Axis.OUTER, ctx.timeout(timeout_s))
 
 
 def tilt_step(inner_deg: float) -> str:
@@ -120,10 +129,6 @@ def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
     tt = ctx.turntable
     attempts = 0
 
-    def to_start() -> None:
-        tt.move_to(Axis.OUTER, 0.0)
-        tt.wait_in_position(Axis.OUTER, ctx.timeout(30.0))
-
     def turn() -> str:
         nonlocal attempts
         attempts += 1
@@ -133,7 +138,7 @@ def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
             tt.wait_in_position(Axis.OUTER, ctx.timeout(360.0 / rate_deg_s + 20.0))
         return label
 
-    ctx.step(to_start_step(segment), to_start, fraction)
+    ctx.step(to_start_step(segment), lambda: move_outer(ctx, 0.0), fraction)
     return ctx.step(revolution_step(segment, rate_deg_s), turn, fraction)
 
 

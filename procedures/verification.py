@@ -17,10 +17,9 @@ from bench.calibration.params import apply
 from bench.certificates import APPLIED_KEY
 from bench.engine import RunContext, RunLookup
 from bench.plan import Plan
-from bench.ports import Axis
 from bench.procedure import Procedure, number_list
 from bench.verification_math import station_errors, station_name
-from procedures.common import Planner, prepare_table, set_tilt
+from procedures.common import Planner, move_outer, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")
 CALIBRATION_PATTERN = r"^(|none|[0-9]{1,18}|R-[0-9]{8}-[0-9]{4,})$"
@@ -82,17 +81,13 @@ class Verification(Procedure):
         prepare_table(ctx, inner_deg=params["tilts_deg"][0])
         stations = list(itertools.product(params["tilts_deg"], params["azimuths_deg"]))
         verdicts = []
-        tt = ctx.turntable
         n = params["samples_per_station"]
         for i, (tilt, azimuth) in enumerate(stations):
             name = station_name(tilt, azimuth)
             set_tilt(ctx, tilt)
 
-            def go(azimuth: float = azimuth) -> None:
-                tt.move_to(Axis.OUTER, azimuth)
-                tt.wait_in_position(Axis.OUTER, ctx.timeout(40.0))
-
-            ctx.step(f"station {name}: outer to {azimuth:g}°", go, i / len(stations))
+            ctx.step(f"station {name}: outer to {azimuth:g}°",
+                     lambda azimuth=azimuth: move_outer(ctx, azimuth, 40.0), i / len(stations))
 
             def hold(name: str = name) -> None:
                 with ctx.recording(f"station {name}"):
