@@ -48,6 +48,7 @@ from bench.ports import (
     Sample,
     SensorStream,
     Turntable,
+    TurntableStatus,
 )
 from bench.procedure import Procedure
 from bench.samples import SampleSet
@@ -302,17 +303,29 @@ def _sensor_serial(devices: Mapping[str, Any]) -> str | None:
 
 
 def safe_stop(turntable: Turntable | None, ctx: RunContext | None = None) -> bool:
-    """Stop all motion, best effort; True if the stop was confirmed."""
+    """Stop all motion and wait until the device reports both axes at rest (on the run's
+    clock, bounded by the deceleration the device reports); True if it did.  Best effort:
+    a lost link can be neither stopped nor waited on (the device watchdog stops the table
+    then), and that is logged and returned as False."""
     if turntable is None:
         return True
     try:
         turntable.stop_all()
+        turntable.wait_stopped(None, stop_timeout(turntable.status()))
         return True
-    except Exception as exc:  # the link may be gone: the device watchdog stops it then
+    except Exception as exc:
         if ctx is not None:
             with contextlib.suppress(Exception):
-                ctx.log(f"stop failed: {exc}", kind="warning")
+                ctx.log(f"the table is not confirmed at rest: {exc}", kind="warning")
         return False
+
+
+def stop_timeout(status: TurntableStatus) -> float:
+    """Seconds to allow for the table to come to rest after a stop: each axis decelerates
+    at its ACCEL_LIMIT, with a margin for the polls and the link."""
+    decel = max(abs(a.rate_deg_s) / a.accel_limit_deg_s2 if a.accel_limit_deg_s2 > 0 else 0.0
+                for a in (status.outer, status.inner))
+    return 1.5 * decel + 10.0
 
 
 def _publish_plan(ctx: RunContext, procedure: Procedure, params: Mapping[str, Any],
