@@ -70,6 +70,27 @@ class StepFailed(Exception):
     """A step could not be completed and the operator did not retry it."""
 
 
+class StopRequest(threading.Event):
+    """A run's stop signal (``RunContext.stop``): set from another thread (a console's
+    abort, a signal's stopper), the run ends as aborted at its next step.  A stop for a
+    signal carries the interrupt (``KeyboardInterrupt``, ``Terminated``): the run is then
+    recorded as interrupted and the engine raises it once the run is recorded, as a Ctrl-C
+    always ended the process (exit 130, 143).  Giving the interrupt alone (an attribute
+    write, all a signal handler may do where it lands) already counts as set."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.interrupt: KeyboardInterrupt | None = None
+
+    def request(self, interrupt: KeyboardInterrupt | None = None) -> None:
+        if interrupt is not None and self.interrupt is None:
+            self.interrupt = interrupt
+        self.set()
+
+    def is_set(self) -> bool:
+        return self.interrupt is not None or super().is_set()
+
+
 @dataclass
 class Devices:
     """The bench as the engine sees it: the ports and the clock that times them."""
@@ -103,14 +124,14 @@ class Calibration:
 def classify(exc: BaseException, stop_requested: bool = False) -> tuple[str, str]:
     """(status, outcome) for an exception that ended a run."""
     name = type(exc).__name__
-    if isinstance(exc, OperatorAbort):
-        return "aborted", f"operator abort: {exc}"
-    if stop_requested:  # the table stop behind an abort ends a wait with some error
-        return "aborted", f"operator abort: stopped by the operator ({name}: {exc})"
     if isinstance(exc, Terminated):
         return "aborted", "terminated (SIGTERM)"
     if isinstance(exc, KeyboardInterrupt):
         return "aborted", "interrupted by Ctrl-C"
+    if isinstance(exc, OperatorAbort):
+        return "aborted", f"operator abort: {exc}"
+    if stop_requested:  # the table stop behind an abort ends a wait with some error
+        return "aborted", f"operator abort: stopped by the operator ({name}: {exc})"
     if isinstance(exc, DeviceError) and exc.kind == SAFETY:
         return "aborted", f"safety stop: {exc}"
     if isinstance(exc, DeviceError):
@@ -360,7 +381,9 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     """Run ``procedure`` and record it; never returns with the table moving.
 
     ``stop``, when set from another thread (a console's abort), ends the run as aborted at
-    the next step; the caller also stops the table so that a running wait ends at once.
+    the next step; the caller also stops the table so that a running wait ends at once.  A
+    ``StopRequest`` that carries an interrupt (a signal, ``bench.app.runner``) ends it as
+    interrupted, and the interrupt is raised once the run is recorded.
     A sensor that does not answer its identity request raises before any run is recorded,
     and so does a store whose disk has less than its margin free.  A store that stops
     taking the records (disk full) ends the run: the table is stopped, the run recorded
@@ -385,7 +408,8 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     clock = devices.clock
     acquisition = Acquisition(devices.sensor, devices.recorder, devices.rate_hz, clock)
     ctx = RunContext(run, bus, store_sub, devices, acquisition, operator, config, reference,
-                     params, identities["sensor"]["serial"], stop or threading.Event())
+                     params, identities["sensor"]["serial"],
+                     stop if stop is not None else StopRequest())
     status, outcome = "finished", "completed"
     interrupted: BaseException | None = None
     with clock.actor():
@@ -400,10 +424,13 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
                               on_event=ctx.device_event)  # a sub's reset, as it happens
             procedure.run(ctx, dict(params))
         except BaseException as exc:  # every way out ends here: stop first, then record
+            # a signal's stop ends the run with whatever error the stop causes (the wait
+            # that the table stop ends, the step that sees it): the signal is the cause
+            signalled = getattr(ctx.stop, "interrupt", None)
             if store_sub.failure is not None:  # the store stopped taking the records
                 status, outcome = "failed", store_sub.outcome
             else:
-                status, outcome = classify(exc, ctx.stop.is_set())
+                status, outcome = classify(signalled or exc, ctx.stop.is_set())
             if status == "failed":
                 with contextlib.suppress(StoreWriteError):  # error() below reports it
                     ctx._emit(rec.LogLine, level="error", message=outcome,
@@ -411,7 +438,10 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
             if isinstance(exc, KeyboardInterrupt):
                 interrupted = exc
         finally:
-            stopped = safe_stop(devices.turntable, ctx)
+            try:
+                stopped = safe_stop(devices.turntable, ctx)
+            except KeyboardInterrupt as exc:  # a second Ctrl-C in the wait: record, raise
+                stopped, interrupted = False, interrupted or exc
             with contextlib.suppress(Exception):
                 acquisition.stop()
             with contextlib.suppress(Exception):
@@ -420,6 +450,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
             verdict = run_verdict(ctx.verdicts, status)
             ctx._emit(rec.RunEnded, status=status, outcome=outcome, verdict=verdict,
                       stop_confirmed=stopped)
+    interrupted = getattr(ctx.stop, "interrupt", None) or interrupted
     if interrupted is not None:
         raise interrupted
     store_error = store_sub.error()

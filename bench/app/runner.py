@@ -7,11 +7,15 @@ its parameters, the configuration, the scenario.  The engine then guarantees the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import os
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +33,9 @@ from bench.app.session import (
 )
 from bench.chain import Sealer
 from bench.config import load_config
-from bench.engine import RunSummary, run_procedure
-from bench.errors import DeviceUnavailable, UserInputError
-from bench.ports import DeviceError
+from bench.engine import RunSummary, StopRequest, run_procedure
+from bench.errors import DeviceUnavailable, Terminated, UserInputError
+from bench.ports import DeviceError, Turntable
 from bench.store import Store
 from procedures import get_procedure
 
@@ -115,16 +119,130 @@ def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], stor
                subscribers: Sequence[rec.Subscriber] = (),
                sealer: Sealer | None = None) -> RunSummary:
     """One run on an open bench (several runs may share one); ``subscribers`` get the run's
-    records besides the store and the progress lines; ``sealer`` seals it at its end."""
+    records besides the store and the progress lines; ``sealer`` seals it at its end.
+    In the main thread, Ctrl-C (and SIGTERM where the app catches it) asks the run to stop
+    (``signals_stop_the_run``); the interrupt is raised once the run is recorded."""
+    stop = StopRequest() if stop is None else stop
     try:
-        return run_procedure(
-            procedure, params, store=store, devices=bench.devices, operator=operator,
-            config=bench.config, reference=reference, operator_name=operator_name,
-            subscribers=[progress_lines(progress or ProgressPrinter()), *subscribers],
-            stop=stop, sealer=sealer)
+        with signals_stop_the_run(bench.turntable, stop, operator) as operator:
+            return run_procedure(
+                procedure, params, store=store, devices=bench.devices, operator=operator,
+                config=bench.config, reference=reference, operator_name=operator_name,
+                subscribers=[progress_lines(progress or ProgressPrinter()), *subscribers],
+                stop=stop, sealer=sealer)
     except DeviceError as exc:  # only the identity request before the run can raise one
         raise DeviceUnavailable(f"sensor sub: {exc}; check its cable and [sensor] port"
                                 ) from None
+
+
+RUN_SIGNALS = {signal.SIGINT: (KeyboardInterrupt, "Ctrl-C"),
+               signal.SIGTERM: (Terminated, "SIGTERM")}
+_CLOSE = b"\0"  # to the stopper: the run is over
+
+
+@contextlib.contextmanager
+def signals_stop_the_run(turntable: Turntable, stop: Any, operator: Any) -> Iterator[Any]:
+    """During the block, Ctrl-C (and SIGTERM, where a Python handler takes it today) asks the
+    run to stop, as the console's STOP ALL does, instead of raising where it lands; yields
+    the operator to use.
+
+    Raised at an arbitrary bytecode of the main thread, a KeyboardInterrupt can leave state
+    half-updated: the lock-step clock's bookkeeping, a driver's Modbus transaction.  So the
+    signal's C-level wake-up byte wakes a stopper thread, which records the interrupt in the
+    run's ``StopRequest`` and stops the table; the run then ends through its abort path and
+    the engine raises the interrupt once the run is recorded (exit 130 / 143).  Where it is
+    safe it raises at once, as before: at a question on the terminal (the main thread waits
+    in its ``readline``), and for a second signal before the run is over (the way out if
+    the run does not end).  Outside the main thread, or with a stop that is not a
+    ``StopRequest`` (a console's), it does nothing.
+    """
+    caught = {s: signal.getsignal(s) for s in RUN_SIGNALS}
+    caught = {s: h for s, h in caught.items() if callable(h)}  # ignored / default: kept
+    if not caught or not isinstance(stop, StopRequest) or \
+            threading.current_thread() is not threading.main_thread():
+        yield operator
+        return
+    asking = _Asking(operator) if isinstance(operator, TerminalOperator) else None
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    stopper = threading.Thread(target=_stopper, args=(read_fd, turntable, stop, caught, asking),
+                               name="signal stopper", daemon=True)
+    stopper.start()
+    seen = dict.fromkeys(caught, 0)
+
+    def handler(signum: int, frame: Any) -> None:  # the main thread, between bytecodes
+        seen[signum] += 1
+        if asking is not None and asking.waiting:
+            asking.interrupted = True
+            caught[signum](signum, frame)  # raises, as without this handler
+        if sum(seen.values()) > 1:
+            caught[signum](signum, frame)
+        if stop.interrupt is None:  # the run sees it at its next step (the stopper may lag)
+            kind, name = RUN_SIGNALS[signal.Signals(signum)]
+            stop.interrupt = kind(name)
+
+    previous_fd = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+    try:
+        for signum in caught:
+            signal.signal(signum, handler)
+        yield asking or operator
+    finally:
+        for signum, previous in caught.items():
+            signal.signal(signum, previous)
+        signal.set_wakeup_fd(previous_fd)
+        with contextlib.suppress(OSError):
+            os.write(write_fd, _CLOSE)
+        stopper.join(timeout=10.0)
+        os.close(write_fd)
+        os.close(read_fd)
+
+
+class _Asking:
+    """The terminal operator, noting while it waits for an answer (where Ctrl-C may raise:
+    the main thread is then inside the terminal's ``readline``, and nothing is half-done)."""
+
+    def __init__(self, operator: TerminalOperator) -> None:
+        self.operator, self.waiting = operator, False
+        self.interrupted = False  # Ctrl-C raised in a question (nothing left to say)
+
+    @contextlib.contextmanager
+    def _waiting(self) -> Iterator[None]:
+        self.waiting = True
+        try:
+            yield
+        finally:
+            self.waiting = False
+
+    def prompt(self, message: str, kind: str = "info", data: Any = None) -> None:
+        with self._waiting():
+            self.operator.prompt(message, kind, data)
+
+    def choose(self, message: str, options: Sequence[str], kind: str = "choose",
+               data: Any = None) -> str:
+        with self._waiting():
+            return self.operator.choose(message, options, kind, data)
+
+
+def _stopper(read_fd: int, turntable: Turntable, stop: StopRequest, caught: dict[int, Any],
+             asking: _Asking | None) -> None:
+    """The signal's work, off the main thread: the interrupt recorded, the table stopped
+    (once: the main thread's handler may have recorded the interrupt first)."""
+    acted = False
+    while data := os.read(read_fd, 64):
+        for signum in data:  # each byte a signal's number (the C handler writes them)
+            if signum == _CLOSE[0]:
+                return
+            if signum not in caught or acted:
+                continue
+            acted = True
+            kind, name = RUN_SIGNALS[signal.Signals(signum)]
+            stop.request(kind(name))
+            with contextlib.suppress(Exception):  # a lost link: the device watchdog stops it
+                turntable.stop_all()
+            if asking is None or not (asking.waiting or asking.interrupted):
+                with contextlib.suppress(Exception):
+                    print(f"magbench: {name}: stopping the table and the run ({name} "
+                          "again interrupts at once)", file=sys.stderr, flush=True)
 
 
 def seal_line(store: Store, run: Any, sealer: Sealer | None, keys: Path) -> str:
