@@ -92,9 +92,11 @@ class _TruthTap:
 
         def sample(t_s: Any, outer: Any, inner: Any) -> Any:
             readings = original(t_s, outer, inner)
-            clock0 = int(getattr(sensor, "_clock0_us", 0))
+            # the sub stamps a frame with µs since its clock origin (its last reset); the
+            # physics is sampled at simulated time, so the key is the difference
+            clock0 = round(sensor.clock_origin_s * 1e6)
             for t, B in zip(np.atleast_1d(t_s), readings.B_true_uT, strict=True):
-                self._by_t_us[int(round(float(t) * 1e6)) - clock0] = B
+                self._by_t_us[round(float(t) * 1e6) - clock0] = B
             return readings
 
         physics.sample = sample
