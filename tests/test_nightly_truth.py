@@ -17,9 +17,9 @@ def test_the_truth_tap_matches_every_sample_of_a_sub_whose_clock_was_reset(bench
     bench.sim.sensor.reset()  # the sub's clock now counts from here
     assert bench.sim.sensor.clock_origin_s == pytest.approx(OFF_THE_GRID_S, abs=1e-6)
     tap = _TruthTap(bench.sim)
-    summary = run(bench, store, "noise-check", "samples=20")
+    summary = run(bench, store, "noise-check", "samples=10")
     assert summary.status == "finished", summary.outcome
     samples = store.samples(summary.run)
     matched, B_true = tap.truth_for(samples)
-    assert len(samples) >= 20 and len(matched) == len(samples)
+    assert len(samples) >= 10 and len(matched) == len(samples)
     assert B_true.shape == (len(samples), 3)

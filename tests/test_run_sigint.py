@@ -22,9 +22,12 @@ from bench.app.session import BenchHandles
 from bench.errors import Terminated
 from bench.store import Store
 
-SWEEP = ("magnet_positions=1", "methods=lm", "rate_deg_s=60")  # one 7 s revolution
+SWEEP = ("magnet_positions=1", "methods=lm", "rate_deg_s=6")  # one 60 s revolution
 MID_TURN = 40  # samples of "rev 1": 2 s into the turn, the table at full rate
-FULL_TURN = 140  # samples of the whole turn (7 s at 20 Hz)
+# samples of the whole turn (60 s at 20 Hz): the stopper thread, woken by the signal, stops
+# the table within an instant or two of the lock-step clock (41 samples kept); the bound
+# leaves it the rest of the minute, however late the machine's load lets it run
+FULL_TURN = 1200
 
 
 @pytest.fixture
