@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid
+from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid, semi_axes
 from bench.calibration.params import PARAM_NAMES, paper_bounds
 
 Array = NDArray[np.float64]
@@ -56,7 +56,9 @@ def search_box(m: Array, field_uT: float, kind: str = "data") -> SearchBox:
         return SearchBox(lb, ub, "paper")
     try:
         centre, M = fit_ellipsoid(m)
-        semi = 1.0 / np.sqrt(np.linalg.eigvalsh(M))
+        # not 1/√eigvalsh(M) behind a strict > 0: semi_axes refuses an eigenvalue that
+        # is not resolved from zero (relative to the largest), where 1/√λ is rounding
+        semi = semi_axes(M)
         if not (np.all(np.isfinite(centre)) and np.all(np.isfinite(semi))):
             raise EllipsoidFitError("not finite")
         half_b, k_limit, source = float(semi.max()), K_MARGIN * field_uT / float(semi.min()), \

@@ -11,10 +11,13 @@ never build the 2N × 12 Jacobian (115 MB, and scipy copies it).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 from numpy.typing import NDArray
 
 from bench.calibration.chunks import spans
+from bench.calibration.numerics import stacked_r
 from bench.calibration.params import unpack
 
 Array = NDArray[np.float64]
@@ -112,10 +115,13 @@ class FieldResiduals:
         """(R, rᵀr): R the upper-triangular factor of J (J = QR), from a QR of each block
         stacked under the R so far — J's singular values to full precision, in O(p²)
         memory."""
-        R = np.zeros((0, self.n_params))
         rr = 0.0
-        for sl in spans(len(self)):
-            r, J = self.block(theta, sl)
-            R = np.linalg.qr(np.vstack([R, J]), mode="r")
-            rr += float(r @ r)
-        return R, rr
+
+        def rows() -> Iterator[Array]:
+            nonlocal rr
+            for sl in spans(len(self)):
+                r, J = self.block(theta, sl)
+                rr += float(r @ r)
+                yield J
+
+        return stacked_r(rows(), self.n_params), rr
