@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bench.calibration.chunks import CHUNK, spans
+from bench.calibration.numerics import stacked_r
 from bench.calibration.params import unpack
 
 Array = NDArray[np.float64]
@@ -49,20 +50,25 @@ class PaperObjective:
         self._phi_t = np.ascontiguousarray(np.stack(
             [x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, x, y, z, np.ones_like(x)]))
         # Dot-product features ĝ_i m_j (9) and ĝ_i (3): ĝ·K(m − b) = Ψ·(vec K, −K b).
-        # E_w[(ψ·d − c)²] = dᵀ C d + (ψ̄·d − c)² with C the weighted covariance of ψ; with
-        # C = R Rᵀ the first term is ‖d R‖²: one small product per population, and centring
-        # keeps the cancellation small where the residuals vanish.  Ψ is N×12: it is built
-        # a block at a time (``chunks.py``), never whole.
+        # E_w[(ψ·d − c)²] = ‖d Rᵀ‖² + (ψ̄·d − c)² with R the triangular factor of
+        # √w̃·(Ψ − ψ̄) (w̃ = w/Σw): one small product per population, and centring keeps
+        # the cancellation small where the residuals vanish.  R comes from a QR of Ψ's
+        # blocks stacked under the R so far (``numerics.stacked_r``), never from an
+        # eigendecomposition of the covariance RᵀR: that squares the problem, and its
+        # null-space eigenvalues (exactly zero on noise-free data at the truth) come out
+        # at ±ε·λ_max, whose roots (√ε·σ_max) times 2F·N put 0.47 on a zero objective
+        # (issue 19).  Through R the truth's penalty is ε·‖R‖·‖d‖, and anywhere else the
+        # value agrees with the eigendecomposition's to rounding (≤ 1e-10 relative, as
+        # ``plain`` does).  Ψ is N×12: it is built a block at a time (``chunks.py``),
+        # never whole.  ``_penalty_root`` is 12×k (k ≤ 12), used as ``d @ root``.
         wn = w / w.sum()
         self._psi_mean = np.zeros(12)
         for sl in spans(self.n):
             self._psi_mean += wn[sl] @ self._psi(sl)
-        cov = np.zeros((12, 12))
-        for sl in spans(self.n):
-            centred = self._psi(sl) - self._psi_mean
-            cov += centred.T @ (centred * wn[sl, None])
-        eigval, eigvec = np.linalg.eigh(cov)
-        self._penalty_root = eigvec * np.sqrt(np.maximum(eigval, 0.0))
+        root_w = np.sqrt(wn)
+        R = stacked_r(((self._psi(sl) - self._psi_mean) * root_w[sl, None]
+                       for sl in spans(self.n)), 12)
+        self._penalty_root = np.ascontiguousarray(R.T)
         self._penalty_scale = self.penalty_weight * 2.0 * self.field_uT * w.sum()
         self.evaluations = 0
 
