@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bench.calibration.numerics import canonical_sign
+
 Array = NDArray[np.float64]
 MIRROR_TOLERANCE = 0.05  # rms of ĝ·w (rad) below which gravity counts as coplanar
 
@@ -67,8 +69,7 @@ def mirror_normal(g_unit: Array) -> Array | None:
     w, V = np.linalg.eigh(second)
     if np.sqrt(max(w[0], 0.0)) >= MIRROR_TOLERANCE:
         return None
-    v = V[:, 0]
-    return v if v[np.argmax(np.abs(v))] > 0 else -v
+    return canonical_sign(V[:, 0])  # largest component positive, ties by a margin
 
 
 def resolve(K: Array, g_unit: Array) -> tuple[Array, Handedness]:

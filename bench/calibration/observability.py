@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from bench.calibration.numerics import canonical_sign, dominant_index, rank_tolerance
 from bench.calibration.params import PARAM_NAMES
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.single_axis import detect, raw_plane
@@ -55,12 +56,11 @@ def rotation_axis(m: Array, g: Array | None = None) -> Array | None:
     plane = raw_plane(m)
     if plane is None:
         return None
-    n = plane.normal
-    return n if n[np.argmax(np.abs(n))] > 0 else -n
+    return canonical_sign(plane.normal)  # largest component positive, ties by a margin
 
 
 def describe_axis(axis: Array) -> str:
-    i = int(np.argmax(np.abs(axis)))
+    i = dominant_index(axis)
     if abs(axis[i]) > np.cos(np.radians(10)):
         return f"sensor {AXIS_NAMES[i]}"
     return "axis (" + ", ".join(f"{a:+.2f}" for a in axis) + ")"
@@ -83,7 +83,10 @@ def assess(residuals: FieldResiduals, theta: Array, noise_uT: float | None = Non
     uncertainty = sigma / np.maximum(s, 1e-300)
     good = uncertainty <= 1.0
     rank = int(good.sum())
-    condition = float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
+    # exactly singular (a smallest singular value at rounding level, 1e-17 or 0 by BLAS):
+    # infinite, not 1e17 or inf by CPU; the tolerance is the rank rule of numerics
+    singular = s[-1] <= rank_tolerance((2 * len(residuals), len(s)), float(s[0]))
+    condition = float("inf") if singular else float(s[0] / s[-1])
     axis = rotation_axis(residuals.m, residuals.g_unit)
     messages: list[str] = []
     if judge_fit and residual_rms > POOR_FIT_FACTOR * sigma:

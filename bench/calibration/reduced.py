@@ -32,6 +32,8 @@ from numpy.typing import NDArray
 from scipy import linalg
 from scipy.optimize import least_squares
 
+from bench.calibration.ellipsoid import SHAPE_RTOL
+from bench.calibration.numerics import dominant_index
 from bench.calibration.params import pack
 from bench.calibration.single_axis import RawPlane, SingleAxis, raw_plane
 
@@ -59,7 +61,7 @@ def plane_basis(axis: Array) -> Array:
     own (the paper's atan2(Bx, By) for the z axis).
     """
     axis = axis / np.linalg.norm(axis)
-    k = int(np.argmax(np.abs(axis)))
+    k = dominant_index(axis)  # ties by a margin: the heading reference must not flip by CPU
     eye = np.eye(3)
     if abs(axis[k]) > np.cos(np.radians(10.0)):
         i = (k + 1) % 3 if axis[k] > 0 else (k + 2) % 3
@@ -94,7 +96,9 @@ def _conic_start(p: Array, radius: float) -> Array:
     try:
         centre = -0.5 * np.linalg.solve(A, [d, e])
         M = A / (centre @ A @ centre - f)
-        if np.all(np.linalg.eigvalsh(M) > 0):
+        lam = np.linalg.eigvalsh(M)
+        # an ellipse by a margin (ellipsoid.SHAPE_RTOL), not by the sign of a rounding error
+        if lam[-1] > 0 and lam[0] > SHAPE_RTOL * lam[-1]:
             S = radius * np.real(linalg.sqrtm(M))
             return np.array([S[0, 0], S[0, 1], S[1, 1], *centre])
     except np.linalg.LinAlgError:

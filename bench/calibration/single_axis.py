@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bench.calibration.numerics import canonical_sign
+
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
 PLANAR_RATIO = 0.05  # thickness/width of the raw readings below which they lie in a plane
@@ -124,5 +126,6 @@ def detect(m: Array, g: Array) -> SingleAxis | None:
 
 
 def _positive(v: Array) -> Array:
-    v = v / np.linalg.norm(v)
-    return v if v[np.argmax(np.abs(v))] > 0 else -v
+    # largest component positive, ties within numerics.TIE_MARGIN to the first: an axis
+    # such as (1, 1, 0)/√2 must not take its sign from which component rounding made larger
+    return canonical_sign(v / np.linalg.norm(v))
