@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from bench.calibration.chunks import spans
 from bench.calibration.lm import fit_lm
+from bench.calibration.numerics import rank_tolerance, stacked_r
 from bench.calibration.params import unpack
 from bench.calibration.residuals import FieldResiduals
 
@@ -141,12 +142,20 @@ def determined(g: Array, m: Array, temp_c: Array, theta: Array, field_uT: float,
     """The conditioning half of the auto rule, from the 18-parameter Jacobian at θ."""
     cover = coverage(temp_c)
     res = ThermalResiduals(g, m, temp_c, cover.t_ref_c, field_uT, dip_deg, weights)
-    JtJ, _, _ = res.normal_equations(np.concatenate([theta, np.zeros(6)]))
-    try:
-        cov = np.linalg.inv(JtJ) * noise_uT**2
-    except np.linalg.LinAlgError:
+    # The covariance (JᵀJ)⁻¹σ² from the SVD of J's triangular factor with its columns
+    # scaled to unit norm, not inv(JᵀJ): when temperature moves with the attitude, JᵀJ is
+    # singular in exact arithmetic and inv() either raised or returned huge entries of
+    # either sign (a negative variance clamped to 0 read as "determined").  A smallest
+    # singular value within the rank tolerance (numerics: max(2N, 18)·ε·σ_max) means a
+    # direction with no information: not determined.
+    R, _ = res.triangular(np.concatenate([theta, np.zeros(6)]))
+    norms = np.linalg.norm(R, axis=0)
+    norms[norms == 0] = 1.0
+    _, s, Vt = np.linalg.svd(R / norms)
+    if len(s) < 18 or s[-1] <= rank_tolerance((2 * len(m), 18), float(s[0])):
         return False
-    sd = np.sqrt(np.maximum(np.diag(cov)[12:], 0.0))
+    variance = np.sum((Vt / s[:, None]) ** 2, axis=0) / norms**2 * noise_uT**2
+    sd = np.sqrt(variance[12:])
     # a coefficient's uncertainty × span, as a reading change (µT): b_T directly, k_T
     # through the size of the readings it scales
     scale = np.concatenate([np.ones(3), np.max(np.abs(m - theta[9:]), axis=0)])
@@ -168,19 +177,21 @@ def detect(channels: list[Array], temp_c: Array, m: Array, noise_uT: float
         return False, 0.0
     centre = np.median(m, axis=0)
     n_a = _features(m[:1], centre).shape[1]
-    G = np.zeros((2 * n_a, 2 * n_a))
-    h = np.zeros((len(channels), 2 * n_a))
-    rr = np.zeros(len(channels))
-    for sl in spans(len(m)):  # Gram matrices a block at a time: no N × 20 design matrix
-        X = _design(m[sl], centre, dT[sl])
-        G += X.T @ X
-        for i, r in enumerate(channels):
-            h[i] += X.T @ r[sl]
-            rr[i] += float(r[sl] @ r[sl])
+    k = 2 * n_a
+    # The triangular factor of [X | r_1 … r_c] a block at a time (no N × 22 matrix):
+    # [X | r_i] = Q·R[:, X and r_i], so every least squares below is a small one on R,
+    # and its residual sum of squares a norm (not rᵀr − coef·Xᵀr: the features are exactly
+    # dependent, 1 = x² + y² + z², and that subtraction was rounding where the fit is good).
+    R = stacked_r((np.column_stack([_design(m[sl], centre, dT[sl]), *[r[sl] for r in channels]])
+                   for sl in spans(len(m))), k + len(channels))
+    norms = np.linalg.norm(R[:, :k], axis=0)  # the features' norms (Q keeps them)
+    norms[norms == 0] = 1.0
+    X = R[:, :k] / norms  # unit columns: the rank tolerance is then relative to each
     found, drift = False, 0.0
     for i, r in enumerate(channels):
-        rss_a, rank_a, _ = _reduced(G[:n_a, :n_a], h[i, :n_a], rr[i])
-        rss_f, rank_f, coef = _reduced(G, h[i], rr[i])
+        rss_a, rank_a, _ = _reduced(X[:, :n_a], R[:, k + i], len(r))
+        rss_f, rank_f, coef = _reduced(X, R[:, k + i], len(r))
+        coef = coef / norms
         df1, df2 = rank_f - rank_a, len(r) - rank_f
         if df1 <= 0 or df2 <= 0 or rss_f <= 0:
             continue
@@ -206,10 +217,13 @@ def _design(m: Array, centre: Array, dT: Array) -> Array:
     return np.hstack([A, A * dT[:, None]])
 
 
-def _reduced(G: Array, h: Array, rr: float) -> tuple[float, int, Array]:
-    """Least squares from the Gram matrix: (residual sum of squares, rank, coefficients)."""
-    coef, _, rank, _ = np.linalg.lstsq(G, h, rcond=1e-12)
-    return max(rr - float(coef @ h), 0.0), int(rank), coef
+def _reduced(X: Array, y: Array, n: int) -> tuple[float, int, Array]:
+    """Least squares on the triangular factor of n samples (unit columns): (residual sum
+    of squares, rank, coefficients).  Directions below the rank tolerance (numerics:
+    max(n, k)·ε, relative) are null: the exact dependence 1 = x² + y² + z² sits at ~ε."""
+    coef, _, rank, _ = np.linalg.lstsq(X, y, rcond=rank_tolerance((n, X.shape[1]), 1.0))
+    r = X @ coef - y
+    return float(r @ r), int(rank), coef
 
 
 @dataclass
