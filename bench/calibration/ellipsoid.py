@@ -32,11 +32,12 @@ _C = np.zeros((6, 6))
 _C[:3, :3] = _K / 2 - 1
 np.fill_diagonal(_C[:3, :3], -1.0)
 _C[3:, 3:] = -_K * np.eye(3)
-# An eigenvalue of the fitted shape M below this × the largest is not resolved from zero:
-# A comes from an eigenvector accurate to ~ε·cond (cond of the design, up to ~1e8 for data
-# a fit can use), so √ε leaves rounding far below it; it is a semi-axis ratio of
-# ε^(-1/4) ≈ 8000, which no sensor has (screening: cond K ≤ 10).  Below it the quadric is a
-# cylinder or paraboloid that rounding made look closed, and 1/√λ would be its "semi-axis".
+# An eigenvalue of the quadric's shape below SHAPE_RTOL × the largest is not resolved from
+# zero: its coefficients carry a relative error of about ε·cond(design), and √ε keeps that
+# below the margin for designs up to cond 1e8 (centred, scaled sensor data: 1e2–1e4).  It
+# is a semi-axis ratio of ε^(-1/4) ≈ 8000, far beyond any sensor (cond K ≤ 10).  Below it
+# the quadric is a cylinder or paraboloid that rounding made look closed, and 1/√λ would
+# be a "semi-axis" of 10⁵ µT.
 SHAPE_RTOL = float(np.sqrt(np.finfo(float).eps))
 
 
@@ -51,11 +52,14 @@ def fit_ellipsoid(m: Array) -> tuple[Array, Array]:
       than one numerically null direction (``null_dimension``: ε·scale relative); the
       quadrics through a circle form a 5-dimensional family, through a line more;
     * exactly one null direction is an exact quadric through every reading (noise-free
-      data: a sphere, an ellipsoid); it is taken as it is;
+      data: a sphere, an ellipsoid); it is taken as it is (Li & Griffiths' constraint
+      chooses among candidates, and there is one);
     * otherwise the solution is the generalised eigenvector of Li & Griffiths' problem
       that satisfies their constraint vᵀCv > 0 (as Halíř & Flusser choose it), found as
       the largest eigenvalue of a symmetric matrix: never by the sign of an eigenvalue
-      that is zero in exact arithmetic on noise-free data.
+      that is zero in exact arithmetic on noise-free data;
+    * the quadric is an ellipsoid when its shape matrix is definite by ``SHAPE_RTOL``
+      (a cylinder's zero eigenvalue, ±ε by rounding, is not a semi-axis of 10⁵ µT).
     """
     m = np.asarray(m, float)
     origin = m.mean(axis=0) if len(m) else np.zeros(3)
@@ -68,18 +72,17 @@ def fit_ellipsoid(m: Array) -> tuple[Array, Array]:
         raise EllipsoidFitError("readings are degenerate for an ellipsoid fit")
     Ra, Rb, Rc = R[:4, :4], R[:4, 4:], R[4:, 4:]  # linear part first: its Schur complement
     v1 = _null_vector(Rc) if nulls == 1 else _constrained_vector(Rc)  # is RcᵀRc
-    if float(v1 @ _C @ v1) <= 0:
-        raise EllipsoidFitError("no ellipsoid fits the readings")
     v2 = -linalg.solve_triangular(Ra, Rb @ v1)
     a, b_, c, f, g, h = v1
     A = np.array([[a, h, g], [h, b_, f], [g, f, c]])
-    lin, d = v2[:3], v2[3]
-    try:
-        centre = -np.linalg.solve(A, lin)
-    except np.linalg.LinAlgError as exc:
-        raise EllipsoidFitError("the fitted quadric has no centre") from exc
-    M = A / (centre @ A @ centre - d)
-    semi_axes(M)  # raises if M is not (resolvably) positive definite
+    # A definite by the margin, of either sign (v1's sign is arbitrary); then A is
+    # invertible and the quadric has a centre
+    lam = np.linalg.eigvalsh(A)
+    if lam[0] * lam[-1] <= 0 or np.min(np.abs(lam)) <= SHAPE_RTOL * np.max(np.abs(lam)):
+        raise EllipsoidFitError("the fitted quadric is not an ellipsoid")
+    centre = -np.linalg.solve(A, v2[:3])
+    M = A / (centre @ A @ centre - v2[3])
+    semi_axes(M)  # raises unless M is positive definite by the same margin
     return origin + centre * scale, M / scale**2
 
 
