@@ -222,3 +222,18 @@ def test_plane_basis_of_a_45_degree_axis_does_not_depend_on_rounding():
              for a, b in ((h, h), (np.nextafter(h, 0), h), (h, np.nextafter(h, 0)))]
     for other in bases[1:]:
         np.testing.assert_allclose(other, bases[0], atol=1e-15)
+
+
+@pytest.mark.parametrize("make", [single_axis_sweep, drilling_spin])
+def test_the_lost_parameters_are_named_the_same_whatever_the_rounding(make):
+    """On noise-free one-axis data the weak singular values are all at rounding level, so
+    the SVD's basis of them is any rotation; the messages must not follow it."""
+    d = make(400, seed=0, truth=NOISE_FREE)
+    res = FieldResiduals(d.samples.g, d.samples.m, d.field_uT, d.dip_deg)
+    seen = []
+    for how in ROUNDINGS:
+        res.m = rounded(d.samples.m, how)
+        obs = assess(res, pack(NOISE_FREE.K, NOISE_FREE.b), noise_uT=0.05)
+        seen.append([s for s in obs.unobservable if s.startswith("not determined")])
+    assert seen[0] and seen[1] == seen[0] and seen[2] == seen[0]
+    assert "K33 + bz" in " ".join(seen[0]) or "bz + K33" in " ".join(seen[0])

@@ -99,8 +99,8 @@ def assess(residuals: FieldResiduals, theta: Array, noise_uT: float | None = Non
         else:
             messages.append("the attitudes do not cover enough orientations; add tilts "
                             "(a multi-position plan) to identify every parameter")
-        for i in np.flatnonzero(~good):
-            messages.append("not determined: " + _combination(Vt[i]))
+        for v in _canonical_basis(Vt[~good]):
+            messages.append("not determined: " + _combination(v))
     return Observability(rank == 12, rank, condition, messages, axis)
 
 
@@ -109,8 +109,30 @@ def _svd(A: Array) -> tuple[Array, Array]:
     return s, Vt
 
 
+def _canonical_basis(rows: Array) -> list[Array]:
+    """An orthonormal basis of the span of ``rows`` that does not depend on the basis the
+    SVD returned: where weak singular values are equal in exact arithmetic (noise-free
+    data: all at rounding level) the SVD's vectors are any rotation of each other, and a
+    rounding error chose which parameters each message named.  Pivoted on the parameters
+    instead: the one most in the span first (ties by ``dominant_index``), its projection,
+    then the same in what is left."""
+    P = rows.T @ rows  # the projector onto the span: the same whatever basis spans it
+    basis = []
+    for _ in range(len(rows)):
+        d = np.clip(np.diag(P), 0.0, None)
+        j = dominant_index(d)
+        if d[j] <= 0:
+            break
+        v = P[:, j] / np.sqrt(d[j])
+        basis.append(v)
+        P = P - np.outer(v, v)
+    return basis
+
+
 def _combination(v: Array) -> str:
-    """The parameters a weak direction is made of, largest first."""
-    order = np.argsort(-np.abs(v))
-    parts = [PARAM_NAMES[j] for j in order if abs(v[j]) >= 0.25 * abs(v[order[0]])]
+    """The parameters a weak direction is made of, largest first (magnitudes equal to
+    1e-6 in index order: K12 and K21 of a symmetric direction must not swap by CPU)."""
+    mags = np.round(np.abs(v) / np.max(np.abs(v)), 6)
+    order = np.argsort(-mags, kind="stable")
+    parts = [PARAM_NAMES[j] for j in order if mags[j] >= 0.25]
     return " + ".join(parts[:4])
