@@ -34,7 +34,10 @@ def _vec(v: ArrayLike) -> Array:
 
 
 def _wrap360(deg: Array) -> Array:
-    return np.mod(deg, 360.0)
+    # np.mod(−1e−15, 360) is 360.0: an angle of 0 computed a rounding error below it
+    # would read 360 on one CPU and 0 on another; [0, 360) as documented
+    wrapped = np.mod(deg, 360.0)
+    return wrapped - 360.0 * (wrapped >= 360.0)
 
 
 def total(v: ArrayLike) -> Array:

@@ -206,6 +206,12 @@ def test_ranges_of_the_outputs():
         assert np.all((angles >= 0) & (angles < 360))
 
 
+def test_an_angle_a_rounding_error_below_zero_reads_zero_not_360():
+    """np.mod(−1e−15, 360) is 360.0: north would read 360 or 0 by the sign of rounding."""
+    B = np.array([[1.0, -1e-17, 0.0], [1.0, 1e-17, 0.0], [1.0, 0.0, 0.0]])
+    assert np.all(survey.magnetic_toolface_deg(B) < 1e-12)
+
+
 # --- vectorisation ------------------------------------------------------------------------
 
 def per_vector(fn, *arrays):
