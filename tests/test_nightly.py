@@ -150,7 +150,7 @@ def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios, tm
     for cid, doc in cluster_docs.items():
         mine = {k: v["value"] for k, v in pool[cid]["figures"].items() if not is_timing(k)}
         theirs = {k: v["value"] for k, v in doc["figures"].items() if not is_timing(k)}
-        assert theirs == mine, cid
+        assert theirs == mine, cid  # exact: both run one BLAS thread (nightly_exec.CASE_ENV)
     assert "pso.azimuth_deg" in cluster_docs[CLEAN]["figures"]
 
 

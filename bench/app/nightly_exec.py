@@ -75,6 +75,11 @@ def run_local(specs: Sequence[CaseSpec], workers: int) -> Iterator[dict[str, Any
 
 
 HARD_GRACE_S = 60.0
+# One BLAS thread per case process, as a Dask nanny starts its workers (distributed's
+# pre-spawn-environ): the figures then do not depend on where a case ran (a threaded BLAS
+# may sum in another order, and a population search amplifies one ulp), and ``workers``
+# cases at a time do not oversubscribe the cores.
+CASE_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
 def _run_in_process(spec: CaseSpec, live: set[subprocess.Popen[bytes]]) -> dict[str, Any]:
@@ -87,7 +92,8 @@ def _run_in_process(spec: CaseSpec, live: set[subprocess.Popen[bytes]]) -> dict[
             json.dumps(dataclasses.asdict(spec)), str(result)]
     with open(work / f"{cid}.log", "wb") as log:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                start_new_session=True, cwd=REPO)
+                                start_new_session=True, cwd=REPO,
+                                env={**os.environ, **CASE_ENV})
         live.add(proc)
         try:
             code = proc.wait(timeout=spec.timeout_s + HARD_GRACE_S)
