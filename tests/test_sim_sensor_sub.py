@@ -508,7 +508,7 @@ def test_default_mounting_is_body_to_earth_and_stands_the_sub_vertical():
     phys = SensorPhysics.ideal(reference=REF, mounting=Mounting(roll_deg=25.0))
     _, outer, inner = random_angles(50)
     np.testing.assert_allclose(phys.attitude(outer, inner), body_to_earth(inner, outer, 25.0),
-                               atol=1e-15)
+                               atol=1e-13)  # two compositions of rotations: a few ulp of 1
     outer = np.linspace(0, 360, 13)
     r = phys.sample(np.linspace(0, 1, 13), outer, 0.0)
     np.testing.assert_allclose(r.G_true_ms2, np.tile([0, 0, STANDARD_GRAVITY], (13, 1)),
@@ -544,7 +544,7 @@ def test_other_mountings_put_the_named_axis_down_and_reject_non_rotations():
     C = rot_z(0.3) @ rot_x(1.1)
     phys = SensorPhysics.ideal(reference=REF, mounting=Mounting(matrix=tuple(map(tuple, C))))
     np.testing.assert_allclose(phys.attitude(10.0, 20.0)[0],
-                               body_to_earth(20.0, 10.0, 0.0) @ C, atol=1e-15)
+                               body_to_earth(20.0, 10.0, 0.0) @ C, atol=1e-13)  # ulps of 1
     with pytest.raises(ValueError, match="proper rotation"):
         Mounting(matrix=((1, 0, 0), (0, 1, 0), (0, 0, -1))).C_mount()
 

@@ -122,7 +122,8 @@ def test_station_errors_broadcast_over_draws_as_one_station_at_a_time():
         for s in range(5):
             one = station_errors(g[d, s], B[d, s], tilt[d, s], outer[s], F_UT, DIP_DEG,
                                  declination[d, 0], 3.0).stacked()
-            np.testing.assert_array_equal(whole[d, s], one)
+            # vectorised vs one station: SIMD and scalar paths agree to rounding, not bits
+            np.testing.assert_allclose(whole[d, s], one, rtol=1e-12, atol=1e-9)
 
 
 # --- the budget ----------------------------------------------------------------------------
