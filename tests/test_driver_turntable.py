@@ -1,7 +1,9 @@
 """The Modbus turntable driver against the simulator: commands, waits, limits, rejects.
 
-Real loopback TCP, RTU frames over TCP and RTU on a pty; the clock runs at 40×.  What the
-table really did is read from the simulator's motion model, not from the driver.
+Real loopback TCP, RTU frames over TCP and RTU on a pty; host and simulator share the
+lock-step clock, so every wait and every keep-alive falls on the same simulated instant in
+every run.  What the table really did is read from the simulator's motion model, not from
+the driver.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from test_driver_turntable_bench import SimBench, ready_driver, wait_until
+from test_driver_turntable_bench import SimBench, ready_driver
 
 from bench.ports import Axis, Direction, Turntable
 from drivers.modbus_link import Endpoint
@@ -32,9 +34,8 @@ TIME_REGS = {4, 5, 6}  # HEARTBEAT, UPTIME_MS: they change by themselves
 
 @pytest.fixture
 def bench() -> Iterator[SimBench]:
-    b = SimBench()
-    yield b
-    b.close()
+    with SimBench() as b:
+        yield b
 
 
 def angle_close(a: float, b: float, tol: float = 1e-3) -> bool:
@@ -61,20 +62,22 @@ def test_endpoints_from_urls() -> None:
 
 
 def test_connect_reads_identity_maxima_and_sets_the_watchdog(bench: SimBench) -> None:
-    tt = bench.driver(watchdog_wall_s=1.0)
+    tt = bench.driver(watchdog_s=1.0)
     assert isinstance(tt, Turntable)
     assert tt.limits[Axis.OUTER] == AxisLimits(Axis.OUTER, 1200.0, 1200.0, 36000.0, True)
     assert tt.limits[Axis.INNER] == AxisLimits(Axis.INNER, 60.0, 120.0, 360.0, False,
                                                -180.0, 180.0)
     st = tt.status()
-    assert st.watchdog_ms == bench.device_ms(1.0) == bench.motion.watchdog_timeout_ms
+    assert st.watchdog_ms == 1000 == bench.motion.watchdog_timeout_ms
     assert st.ready and st.remote and not (st.all_enabled or st.all_homed or st.moving)
     assert st.outer.rate_limit_deg_s == 360.0 and st.inner.accel_limit_deg_s2 == 60.0
     assert st.inner.soft_min_deg == -180.0 and st.outer.soft_min_deg is None
     outer, inner, t1 = tt.read_positions()
     assert (outer, inner) == (0.0, 0.0)  # not homed: reads 0 where it powered up
-    wait_until(lambda: tt.read_positions()[2] > t1, "device time to advance")
-    assert t1 is not None and abs(t1 - bench.clock.now()) < 1.0
+    assert t1 is not None
+    bench.wait_until(lambda: tt.read_positions()[2] > t1, "device time to advance")
+    t2 = tt.read_positions()[2]
+    assert t2 is not None and abs(t2 - bench.clock.now()) <= 0.001  # one clock: UPTIME_MS
     assert not tt.keepalive_active  # nothing moves: no keep-alives
 
 
@@ -83,7 +86,7 @@ def test_home_move_rotate_stop_on_every_transport(bench: SimBench, transport: st
     tt = bench.driver(transport)
     tt.enable()
     assert tt.status().all_enabled
-    st = tt.home(timeout_s=10.0)
+    st = tt.home(timeout_s=30.0)
     assert st.all_homed and st.outer.position_deg == 0.0 and st.inner.position_deg == 0.0
     o, i = bench.motion.angles_at(bench.clock.now())
     assert angle_close(o, 0.0) and abs(i) < 1e-9  # home is the encoder index
@@ -94,7 +97,7 @@ def test_home_move_rotate_stop_on_every_transport(bench: SimBench, transport: st
     assert st.inner.rate_limit_deg_s == 40.0 and st.inner.accel_limit_deg_s2 == 100.0
 
     tt.move_to(Axis.OUTER, 350.0, direction=Direction.POSITIVE)  # the long way round
-    wait_until(lambda: tt.status().outer.rate_deg_s != 0.0, "outer moving")
+    bench.wait_until(lambda: tt.status().outer.rate_deg_s != 0.0, "outer moving")
     assert tt.status().outer.rate_deg_s > 0.0
     assert angle_close(tt.wait_in_position(Axis.OUTER, 10.0).outer.position_deg, 350.0)
 
@@ -124,25 +127,24 @@ def test_outer_targets_wrap_and_rate_above_the_limit_raises_it(bench: SimBench) 
 
 
 def test_keepalive_feeds_the_watchdog_only_while_moving(bench: SimBench) -> None:
-    tt = ready_driver(bench, watchdog_wall_s=0.4, keepalive_s=0.05)
-    timeout_s = bench.device_ms(0.4) / 1000.0  # device seconds
+    tt = ready_driver(bench, watchdog_s=0.4, keepalive_s=0.05)
+    timeout_s = 0.4
     ka = tt.map.system["keepalive"].addr
     tt.rotate(Axis.OUTER, 90.0)
     assert tt.keepalive_active
     t0 = tt.status().uptime_s
     assert t0 is not None
     # three watchdog timeouts of motion, kept alive
-    wait_until(lambda: (tt.status().uptime_s or 0.0) > t0 + 3 * timeout_s,
-               "three watchdog timeouts of motion", timeout_s=10.0)
+    bench.wait_until(lambda: (tt.status().uptime_s or 0.0) > t0 + 3 * timeout_s,
+                     "three watchdog timeouts of motion")
     st = tt.status()
     assert st.moving and not st.watchdog_tripped and st.outer.at_rate
     assert sum(1 for a, _ in writes(tt) if a == ka) >= 3 * 3  # ≥ 3 per timeout
     tt.stop(Axis.OUTER)
     tt.wait_stopped()
-    wait_until(lambda: not tt.keepalive_active, "keep-alive thread to go idle")
+    bench.wait_until(lambda: not tt.keepalive_active, "keep-alive thread to go idle")
     n = sum(1 for a, _ in writes(tt) if a == ka)
-    t_idle = bench.clock.now()
-    wait_until(lambda: bench.clock.now() > t_idle + timeout_s, "a watchdog timeout at rest")
+    bench.sleep(2 * timeout_s)  # two watchdog timeouts at rest
     assert sum(1 for a, _ in writes(tt) if a == ka) == n  # none while idle
     assert not tt.status().watchdog_tripped  # at rest the watchdog does not trip
 
@@ -174,7 +176,7 @@ def test_limits_are_refused_before_anything_is_sent(bench: SimBench,
     tt = ready_driver(bench)
     tt.move_to(Axis.INNER, 20.0)
     tt.wait_in_position(Axis.INNER, 10.0)
-    wait_until(lambda: not tt.keepalive_active, "keep-alives to stop: nothing moves")
+    bench.wait_until(lambda: not tt.keepalive_active, "keep-alives to stop: nothing moves")
     before = tt.link.read(0, 100, "test: registers before")
     n_writes = len(writes(tt))
     with pytest.raises(LimitError, match=quantity) as info:
@@ -205,7 +207,7 @@ def test_device_rejects_raise_command_rejected_with_the_reason(bench: SimBench) 
     assert st.rejected and st.cmd_ack == 0 and st.cmd_seq == 2 and not tt.keepalive_active
     assert not bench.state().outer.moving
 
-    tt.home(Axis.OUTER, timeout_s=10.0)
+    tt.home(Axis.OUTER, timeout_s=30.0)
     bench.inject("local")
     with pytest.raises(CommandRejected) as info:
         tt.rotate(Axis.OUTER, 10.0)
@@ -246,7 +248,7 @@ def edited_map(tmp_path: Path, old: str, new: str) -> Path:
 
 def test_connect_refuses_another_map_version(bench: SimBench, tmp_path: Path) -> None:
     path = edited_map(tmp_path, "version = 1 ", "version = 2 ")
-    tt = ModbusTurntable(bench.endpoint("tcp"), map_path=path)
+    tt = bench.turntable(bench.endpoint("tcp"), map_path=path)
     with pytest.raises(MapMismatch, match="reports map version 1"):
         tt.connect()
     assert not tt.link.is_open
@@ -255,7 +257,7 @@ def test_connect_refuses_another_map_version(bench: SimBench, tmp_path: Path) ->
 def test_modbus_exception_replies_name_the_register(bench: SimBench, tmp_path: Path) -> None:
     # a map that puts the watchdog on a reserved register: the device answers exception 02
     path = edited_map(tmp_path, "watchdog_ms = { addr = 8,", "watchdog_ms = { addr = 12,")
-    tt = ModbusTurntable(bench.endpoint("tcp"), map_path=path)
+    tt = bench.turntable(bench.endpoint("tcp"), map_path=path)
     with pytest.raises(ModbusExceptionError) as info:
         tt.connect()
     e = info.value
@@ -265,24 +267,21 @@ def test_modbus_exception_replies_name_the_register(bench: SimBench, tmp_path: P
     # another unit id over TCP: DEVICE_FAILURE (04) on the very first read
     path = edited_map(tmp_path, "device_id = 1", "device_id = 2")
     with pytest.raises(ModbusExceptionError) as info:
-        ModbusTurntable(bench.endpoint("tcp"), map_path=path).connect()
+        bench.turntable(bench.endpoint("tcp"), map_path=path).connect()
     assert info.value.exception_code == 4 and info.value.names == "map_version … inner.soft_max"
 
 
 def test_a_map_with_split_command_writes_sends_cmd_seq_last(bench: SimBench,
                                                            tmp_path: Path) -> None:
     path = edited_map(tmp_path, "command_one_write = true", "command_one_write = false")
-    tt = ModbusTurntable(bench.endpoint("tcp"), map_path=path, watchdog_ms=0)
+    tt = bench.turntable(bench.endpoint("tcp"), map_path=path, watchdog_ms=0)
     tt.connect()
-    try:
-        tt.enable(Axis.INNER)
-        tt.home(Axis.INNER, timeout_s=10.0)
-        n = len(writes(tt))
-        tt.move_to(Axis.INNER, 12.5)
-        assert [a for a, _ in writes(tt)[n:]] == [61, 62, 63, 65, 67, 69, 71, 73]
-        assert tt.wait_in_position(Axis.INNER, 10.0).inner.position_deg == 12.5
-    finally:
-        tt.close()
+    tt.enable(Axis.INNER)
+    tt.home(Axis.INNER, timeout_s=30.0)
+    n = len(writes(tt))
+    tt.move_to(Axis.INNER, 12.5)
+    assert [a for a, _ in writes(tt)[n:]] == [61, 62, 63, 65, 67, 69, 71, 73]
+    assert tt.wait_in_position(Axis.INNER, 10.0).inner.position_deg == 12.5
 
 
 # --- closing --------------------------------------------------------------------------------
@@ -305,9 +304,9 @@ def test_closing_stops_motion(bench: SimBench) -> None:
 
 def test_leaving_the_context_on_an_error_stops_motion(bench: SimBench) -> None:
     with pytest.raises(RuntimeError, match="procedure bug"):  # noqa: SIM117
-        with ModbusTurntable(bench.endpoint("tcp"), watchdog_ms=0) as tt:
+        with bench.turntable(bench.endpoint("tcp"), watchdog_ms=0) as tt:
             tt.enable()
-            tt.home(timeout_s=10.0)
+            tt.home(timeout_s=30.0)
             tt.rotate(Axis.OUTER, 300.0)
             raise RuntimeError("procedure bug")
     assert bench.state().outer.mode == 0

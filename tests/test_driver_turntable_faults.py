@@ -3,6 +3,11 @@ a frozen device, Ctrl-C, a timeout.  In every case the table must end up stopped
 stopped it (the driver, the device's watchdog, the hardware chain) is read from the
 simulator's motion model.  Faults are injected from a timer thread while the driver is
 inside a wait, as they would arrive in a real run.
+
+Host and simulator share the lock-step clock (``test_driver_turntable_bench``): a fault
+lands at its simulated instant and the driver sees it at the poll that follows, in every
+run.  The tests whose point is wall time (Ctrl-C, how long a lost link takes to report,
+a late reply against a socket timeout) are marked ``realtime``.
 """
 
 from __future__ import annotations
@@ -12,13 +17,13 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
-from test_driver_turntable_bench import SimBench, ready_driver, wait_until
+from test_driver_turntable_bench import Later, SimBench, ready_driver
 
 from bench.ports import Axis
-from drivers.modbus_link import Endpoint
+from drivers.modbus_link import Endpoint, LinkTiming
 from drivers.modbus_turntable import ModbusTurntable
 from drivers.turntable_errors import (
     CommandRejected,
@@ -33,32 +38,20 @@ from drivers.turntable_errors import (
 )
 from sim_drivers.motion import Fault, Reject
 
-LONG_MOVE_DEG = 36000.0  # 100 turns at 100 deg/s: 6 min of device time, 9 s wall at 40×
+LONG_MOVE_DEG = 36000.0  # 100 turns at 100 deg/s: 6 min of device time
 
 
 @pytest.fixture
 def bench() -> Iterator[SimBench]:
-    b = SimBench()
-    yield b
-    b.close()
+    with SimBench() as b:
+        yield b
 
 
-class Later:
-    """Runs ``fn`` once after ``delay_s`` in a timer thread and records when it did."""
-
-    def __init__(self, delay_s: float, fn: Callable[[], object]) -> None:
-        self.at: float | None = None
-
-        def fire() -> None:
-            fn()
-            self.at = time.monotonic()
-        self._timer = threading.Timer(delay_s, fire)
-        self._timer.start()
-
-    def join(self) -> float:
-        self._timer.join()
-        assert self.at is not None
-        return self.at
+@pytest.fixture
+def rt_bench() -> Iterator[SimBench]:
+    """The simulator at 40× the wall clock, the driver on the wall (a real-time test)."""
+    with SimBench(speed=40.0) as b:
+        yield b
 
 
 def start_long_move(tt: ModbusTurntable, bench: SimBench) -> None:
@@ -78,25 +71,27 @@ def all_stop_writes(tt: ModbusTurntable) -> list[str]:
 @pytest.mark.parametrize("transport", ["tcp", "rtu-tcp", "rtu"])
 def test_link_drop_mid_move_raises_link_lost_and_the_returned_link_stops_the_table(
         bench: SimBench, transport: str) -> None:
-    tt = ready_driver(bench, transport, watchdog_wall_s=0)  # watchdog off: only we can stop it
+    tt = ready_driver(bench, transport, watchdog_s=0)  # watchdog off: only we can stop it
     start_long_move(tt, bench)
-    drop = Later(0.2, lambda: bench.inject("link_drop"))
+    drop = Later(bench, 0.2, lambda: bench.inject("link_drop"))
     with pytest.raises(LinkLost) as info:
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
-    took = time.monotonic() - drop.join()
-    # retried (two attempts of 0.5 s), and reported within the documented worst case
-    assert 0.9 * tt.timing.no_reply_s <= took <= tt.timing.worst_case_s + tt.poll_s + 0.3
+    drop.join()
+    # retried: two attempts of 0.5 s (a socket timeout never ends early, whatever the load)
+    assert info.value.elapsed_s >= 0.9 * tt.timing.no_reply_s
     assert "waiting for outer in position" in str(info.value)
     assert tt.link.lost and bench.state().outer.moving  # nothing could reach the table
 
     bench.clear("link_drop")
-    cleared = time.monotonic()
+    cleared = bench.clock.now()
     s = bench.wait_state(lambda s: s.outer.mode == 0, "the driver's stop after the link returned")
-    assert time.monotonic() - cleared <= tt.timing.worst_case_s + 0.5
+    # the keep-alive thread's next probe sends the stop first (plus the harness's poll)
+    assert bench.clock.now() - cleared <= tt._keepalive.period_s + 0.02 + 1e-9
     bench.wait_state(bench.at_rest, "the table at rest")
     assert not s.watchdog_tripped
-    wait_until(lambda: not tt.link.lost, "the restore write's reply")  # may trail the stop
-    first_ok = next(r for r in tt.link.history if r.t > drop.at and r.ok)  # type: ignore[operator]
+    bench.wait_until(lambda: not tt.link.lost, "the restore write's reply")  # may trail the stop
+    assert drop.wall_at is not None
+    first_ok = next(r for r in tt.link.history if r.t > drop.wall_at and r.ok)
     assert first_ok.kind == "write" and first_ok.addr == tt.map.system["sys_control"].addr
     assert "first act" in first_ok.doing
     assert tt.status().outer.homed  # and the driver is usable again
@@ -104,20 +99,37 @@ def test_link_drop_mid_move_raises_link_lost_and_the_returned_link_stops_the_tab
     tt.wait_in_position(Axis.OUTER, timeout_s=10.0)
 
 
+@pytest.mark.realtime
+def test_a_lost_link_is_reported_within_the_documented_worst_case(bench: SimBench) -> None:
+    """``LinkTiming.worst_case_s`` is wall time (socket timeouts): measured on the wall."""
+    tt = bench.driver(watchdog_s=0)
+    bench.inject("link_drop")
+    t0 = time.monotonic()
+    with pytest.raises(LinkLost, match="reading the status"):
+        tt.status()
+    took = time.monotonic() - t0
+    assert 0.9 * tt.timing.no_reply_s <= took <= tt.timing.worst_case_s + 0.3
+    bench.clear("link_drop")
+
+
 def test_link_down_longer_than_the_watchdog_the_device_stops_itself(bench: SimBench) -> None:
-    tt = ready_driver(bench, watchdog_wall_s=0.3, keepalive_s=0.03)
+    # short socket timeouts: while the link is down each probe blocks that long (wall)
+    tt = ready_driver(bench, watchdog_s=1.0, keepalive_s=0.3, timing=LinkTiming(0.5, 0))
     start_long_move(tt, bench)
-    drop = Later(0.3, lambda: bench.inject("link_drop"))
+    drop = Later(bench, 0.3, lambda: bench.inject("link_drop"))
     with pytest.raises(LinkLost):
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
-    drop.join()
+    dropped_at = drop.join()
     s = bench.wait_state(lambda s: s.watchdog_tripped and not s.outer.moving,
                          "the device's watchdog to stop the table")
     assert bench.sim.link_down  # the host could not have sent anything
     assert s.outer.enabled and s.outer.position_deg != 0.0  # a stop, not an e-stop
+    # tripped one timeout after the last keep-alive that arrived (at most one period
+    # before the drop), then a ramp down at the power-on 360°/s²
+    assert dropped_at + 1.0 - 0.3 < bench.clock.now() <= dropped_at + 1.0 + 100.0 / 360.0 + 0.1
 
     bench.clear("link_drop")
-    wait_until(lambda: not tt.link.lost, "the keep-alive thread to bring the link back")
+    bench.wait_until(lambda: not tt.link.lost, "the keep-alive thread to bring the link back")
     st = tt.status()
     assert st.watchdog_tripped and not st.ready
     with pytest.raises(CommandRejected) as info:
@@ -129,14 +141,12 @@ def test_link_down_longer_than_the_watchdog_the_device_stops_itself(bench: SimBe
 
 
 def test_a_server_that_goes_away_and_comes_back(bench: SimBench) -> None:
-    tt = ready_driver(bench, watchdog_wall_s=0)
+    tt = ready_driver(bench, watchdog_s=0)
     port = tt.link.endpoint.port
     tt.rotate(Axis.OUTER, 50.0)
     bench.run(bench.sim.stop())  # the connection is closed under the driver
-    t0 = time.monotonic()
     with pytest.raises(LinkLost, match="reading the status"):
         tt.status()
-    assert time.monotonic() - t0 <= tt.timing.worst_case_s
     assert bench.state().outer.moving
     assert bench.run(bench.sim.start_tcp(port=port)) == port
     st = tt.status()  # reconnects; ALL_STOP goes first
@@ -145,32 +155,32 @@ def test_a_server_that_goes_away_and_comes_back(bench: SimBench) -> None:
 
 
 def test_a_request_queued_behind_a_failing_one_fails_with_it(bench: SimBench) -> None:
-    tt = bench.driver(watchdog_wall_s=0)
+    tt = bench.driver(watchdog_s=0)
     bench.inject("link_drop")
     first: list[BaseException] = []
-    ahead_done: list[float] = []
+    sent_before = len(tt.link.history)
 
     def poll() -> None:
         try:
             tt.status()
         except LinkLost as exc:
             first.append(exc)
-        ahead_done.append(time.monotonic())
+
     def held_by_the_other_thread() -> bool:
         if tt.link.lock.acquire(blocking=False):
             tt.link.lock.release()
             return False
         return True
-    ahead = threading.Thread(target=poll)
+    ahead = threading.Thread(target=poll)  # Modbus only: it never waits on the clock
     ahead.start()
-    wait_until(held_by_the_other_thread, "the other thread's request to be in flight")
+    bench.wait_until(held_by_the_other_thread, "the other thread's request to be in flight")
     with pytest.raises(LinkLost, match="failed with the request ahead of it"):
         tt.status()
-    done = time.monotonic()
     ahead.join()
-    # it failed as soon as the request ahead of it had (not after attempts of its own,
-    # another 1.0 s): measured against the other's end, so a loaded machine does not matter
-    assert first and done - ahead_done[0] < 0.5 * tt.timing.no_reply_s
+    # it failed as soon as the request ahead of it had, without attempts of its own: the
+    # link recorded the one failed request ahead of it and nothing for this one
+    assert first and len(tt.link.history) == sent_before + 1
+    assert not tt.link.history[-1].ok
     bench.clear("link_drop")
 
 
@@ -217,9 +227,11 @@ class DelayingProxy:
                 s.close()
 
 
+@pytest.mark.realtime
 def test_a_late_reply_is_not_taken_for_the_next_one_over_rtu(bench: SimBench) -> None:
+    """A reply later than the socket timeout (wall time: the proxy holds it back)."""
     proxy = DelayingProxy(bench.endpoint("rtu-tcp").port)
-    tt = ModbusTurntable(Endpoint.rtu_over_tcp("127.0.0.1", proxy.port), watchdog_ms=0)
+    tt = bench.turntable(Endpoint.rtu_over_tcp("127.0.0.1", proxy.port), watchdog_ms=0)
     tt.connect()
     try:
         # the first reply comes after the 0.5 s timeout, so the request is sent again; the
@@ -242,10 +254,10 @@ def test_estop_during_a_wait(bench: SimBench) -> None:
     tt = ready_driver(bench)
     start_long_move(tt, bench)
     tt.move_by(Axis.INNER, 90.0)
-    estop = Later(0.2, lambda: bench.inject("estop"))
+    estop = Later(bench, 0.2, lambda: bench.inject("estop"))
     with pytest.raises(EStopActive) as info:
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
-    assert time.monotonic() - estop.join() < 0.5  # seen at the next poll
+    assert bench.clock.now() - estop.join() <= tt.poll_s  # seen at the next poll
     assert info.value.pressed and "pressed" in info.value.reason
     s = bench.state()
     assert bench.at_rest(s) and not s.outer.enabled and not s.inner.enabled
@@ -265,9 +277,10 @@ def test_estop_during_a_wait(bench: SimBench) -> None:
 def test_interlock_during_a_wait(bench: SimBench) -> None:
     tt = ready_driver(bench)
     start_long_move(tt, bench)
-    Later(0.2, lambda: bench.inject("interlock"))
+    opened = Later(bench, 0.2, lambda: bench.inject("interlock"))
     with pytest.raises(InterlockOpen, match="interlock"):
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
+    assert bench.clock.now() - opened.join() <= tt.poll_s
     assert bench.state().outer.mode == 0
     s = bench.wait_state(bench.at_rest, "a controlled stop")
     assert s.outer.enabled  # the interlock stops; it does not disable
@@ -282,7 +295,7 @@ def test_interlock_during_a_wait(bench: SimBench) -> None:
 def test_stall_during_a_wait_raises_the_device_fault(bench: SimBench) -> None:
     tt = ready_driver(bench)
     start_long_move(tt, bench)
-    Later(0.2, lambda: bench.inject("stall", "outer"))
+    Later(bench, 0.2, lambda: bench.inject("stall", "outer"))
     with pytest.raises(DeviceFault) as info:
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
     e = info.value
@@ -299,7 +312,7 @@ def test_stall_during_a_wait_raises_the_device_fault(bench: SimBench) -> None:
 def test_panel_switched_to_local_during_a_wait(bench: SimBench) -> None:
     tt = ready_driver(bench)
     start_long_move(tt, bench)
-    Later(0.2, lambda: bench.inject("local"))
+    Later(bench, 0.2, lambda: bench.inject("local"))
     with pytest.raises(NotRemote):
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
     assert bench.state().outer.mode == 0  # ALL_STOP is accepted even on local
@@ -309,14 +322,17 @@ def test_panel_switched_to_local_during_a_wait(bench: SimBench) -> None:
 # --- the host side: Ctrl-C, timeouts, aborted motion, a frozen device ---------------------------
 
 
-def test_keyboard_interrupt_during_a_wait_stops_motion_and_propagates(bench: SimBench) -> None:
+@pytest.mark.realtime
+def test_keyboard_interrupt_during_a_wait_stops_motion_and_propagates(rt_bench: SimBench
+                                                                      ) -> None:
+    bench = rt_bench
     tt = ready_driver(bench)
     start_long_move(tt, bench)
     # a process started with SIGINT ignored (a background job) would ignore the simulated
     # Ctrl-C too: give this one Python's own handler
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        ctrl_c = Later(0.2, _thread.interrupt_main)
+        ctrl_c = Later(bench, 8.0, _thread.interrupt_main)  # 0.2 s of wall time
         with pytest.raises(KeyboardInterrupt):
             tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
         ctrl_c.join()
@@ -334,9 +350,11 @@ def test_keyboard_interrupt_during_a_wait_stops_motion_and_propagates(bench: Sim
 def test_a_wait_that_times_out_stops_motion(bench: SimBench) -> None:
     tt = ready_driver(bench)
     start_long_move(tt, bench)
+    t0 = bench.clock.now()
     with pytest.raises(WaitTimeout, match="outer in position.*last seen: outer") as info:
         tt.wait_in_position(Axis.OUTER, timeout_s=0.2)
     assert isinstance(info.value, TimeoutError)
+    assert 0.2 <= bench.clock.now() - t0 <= 0.2 + tt.poll_s + 1e-9
     assert bench.state().outer.mode == 0
     bench.wait_state(bench.at_rest, "the table at rest")
 
@@ -344,11 +362,11 @@ def test_a_wait_that_times_out_stops_motion(bench: SimBench) -> None:
 def test_motion_stopped_by_someone_else_aborts_the_wait(bench: SimBench) -> None:
     tt = ready_driver(bench)
     start_long_move(tt, bench)
-    Later(0.2, lambda: tt.stop(Axis.OUTER))  # from another thread, through the same lock
+    Later(bench, 0.2, lambda: tt.stop(Axis.OUTER))  # another thread, through the same lock
     with pytest.raises(MotionAborted, match="mode off"):
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
     tt.move_to(Axis.INNER, 175.0)
-    tt.wait_in_position(Axis.INNER, timeout_s=10.0)
+    tt.wait_in_position(Axis.INNER, timeout_s=30.0)
     tt.rotate(Axis.INNER, 30.0)  # too close to the limit to reach the rate: stops at 180
     with pytest.raises(MotionAborted, match="soft limit"):
         tt.wait_at_rate(Axis.INNER, timeout_s=10.0)
@@ -357,13 +375,13 @@ def test_motion_stopped_by_someone_else_aborts_the_wait(bench: SimBench) -> None
 
 
 def test_a_frozen_device_is_reported(bench: SimBench) -> None:
-    tt = ready_driver(bench, watchdog_wall_s=0, frozen_after_s=0.3)
+    tt = ready_driver(bench, watchdog_s=0, frozen_after_s=0.3)
     start_long_move(tt, bench)
-    Later(0.1, lambda: bench.clock.set_speed(0.0))  # the device answers, its clock stands
-    t0 = time.monotonic()
+    frozen = Later(bench, 0.1, bench.device_clock.freeze)  # it answers, its clock stands
     with pytest.raises(DeviceFrozen, match="heartbeat"):
         tt.wait_in_position(Axis.OUTER, timeout_s=30.0)
-    assert time.monotonic() - t0 < 0.1 + 0.3 + 0.5
-    bench.clock.set_speed(bench.speed)
+    # the heartbeat's last change came at most 10 ms (one tick) before the freeze
+    assert bench.clock.now() - frozen.join() <= 0.3 + tt.poll_s + 1e-9
+    bench.device_clock.thaw()
     assert bench.state().outer.mode == 0  # the stop was sent anyway
     bench.wait_state(bench.at_rest, "the table at rest")

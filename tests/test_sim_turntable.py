@@ -1,10 +1,12 @@
 """The simulated turntable against an independent, plain pymodbus client on real sockets.
 
-The simulator runs in its own thread and event loop, as a device would. The tests talk to it
-only through Modbus (the addresses come from docs/turntable-modbus.md and are written out
-here rather than imported), except where the motion model's angles are checked directly.
-The clock runs at 40× speed. Every outcome is awaited by polling registers until a wall
-deadline, never by a fixed sleep.
+The simulator runs in its own thread and event loop, as a device would (the harness of
+``test_driver_turntable_bench``). The tests talk to it only through Modbus (the addresses
+come from docs/turntable-modbus.md and are written out here rather than imported), except
+where the motion model's angles are checked directly.  The test's thread and the simulator
+share the lock-step clock: simulated time moves only while the test waits on it, so a
+trajectory is sampled at exact simulated instants and every outcome is awaited by polling
+registers until a deadline in simulated time, whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -13,24 +15,19 @@ import math
 import re
 import shutil
 import subprocess
-import time
-from collections.abc import Callable, Coroutine, Iterator
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusIOException
 from pymodbus.framer import FramerType
+from test_driver_turntable_bench import SimBench
 
 from sim_drivers.clock import SimClock
-from sim_drivers.loop_thread import LoopThread
 from sim_drivers.motion import AxisId, Command, Degrade, Mode, MotionModel, Reject
-from sim_drivers.turntable_server import TurntableSimulator
 
-T = TypeVar("T")
 F32 = ModbusTcpClient.DATATYPE.FLOAT32
-SPEED = 40.0
-START_DEG = (37.0, 12.0)  # true power-up angles, so that homing has somewhere to go
 
 # --- the register map, from the document ------------------------------------------------
 MAP_VERSION, SYS_STATUS, FAULT_CODE, FAULT_AXIS, HEARTBEAT, UPTIME = 0, 1, 2, 3, 4, 5
@@ -51,40 +48,17 @@ ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE = 1, 2, 3
 OFF, ABSOLUTE, RELATIVE, RATE_MODE, HOME = 0, 1, 2, 3, 4
 
 
-# --- harness: the simulator in its own thread -----------------------------------------------
-
-
-class Bench:
-    """A TurntableSimulator served from a background event loop."""
-
-    def __init__(self, speed: float = SPEED, start_deg: tuple[float, float] = START_DEG) -> None:
-        self.clock = SimClock(speed)
-        self.motion = MotionModel(self.clock, start_deg=start_deg)
-        self.loop = LoopThread()
-        self.sim = TurntableSimulator(self.clock, self.motion)
-        self.port = self.run(self.sim.start_tcp())
-
-    def run(self, coro: Coroutine[Any, Any, T]) -> T:
-        return self.loop.run(coro)
-
-    def call(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
-        """Run ``fn`` in the simulator's loop thread (fault injection)."""
-        return self.loop.call(fn, *args, **kwargs)
-
-    def close(self) -> None:
-        self.run(self.sim.stop())
-        self.loop.close()
+# --- harness: the simulator in its own thread, on the lock-step clock ------------------------
 
 
 @pytest.fixture
-def bench() -> Iterator[Bench]:
-    b = Bench()
-    yield b
-    b.close()
+def bench() -> Iterator[SimBench]:
+    with SimBench() as b:
+        yield b
 
 
 @pytest.fixture
-def client(bench: Bench) -> Iterator[ModbusTcpClient]:
+def client(bench: SimBench) -> Iterator[ModbusTcpClient]:
     c = ModbusTcpClient("127.0.0.1", port=bench.port, timeout=1.0, retries=1)
     assert c.connect()
     yield c
@@ -141,45 +115,41 @@ def accepted(c: ModbusTcpClient, base: int, mode: int, **kw: Any) -> list[int]:
     return regs
 
 
-def wait_for(c: ModbusTcpClient, pred: Callable[[list[int]], bool], timeout_s: float = 5.0,
-             what: str = "condition") -> list[int]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        regs = read_all(c)
-        if pred(regs):
-            return regs
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}; SYS_STATUS={regs[SYS_STATUS]:#x}"
-                                 f" outer={regs[OUTER + STATUS]:#x}"
-                                 f" inner={regs[INNER + STATUS]:#x}")
-        time.sleep(0.002)
+def wait_for(bench: SimBench, c: ModbusTcpClient, pred: Callable[[list[int]], bool],
+             timeout_s: float = 30.0, what: str = "condition") -> list[int]:
+    """Read the registers on the clock's poll grid until ``pred`` holds."""
+    got: list[list[int]] = []
+
+    def holds() -> bool:
+        got[:] = [read_all(c)]
+        return pred(got[0])
+    try:
+        bench.wait_until(holds, what, timeout_s)
+    except AssertionError:
+        regs = got[0]
+        raise AssertionError(f"timed out waiting for {what}; SYS_STATUS={regs[SYS_STATUS]:#x}"
+                             f" outer={regs[OUTER + STATUS]:#x}"
+                             f" inner={regs[INNER + STATUS]:#x}") from None
+    return got[0]
 
 
-def stepped(bench: Bench, c: ModbusTcpClient, dt: float = 0.02) -> list[int]:
-    """Pause the simulation, step it by ``dt`` and read the image of the new instant: a
+def stepped(bench: SimBench, c: ModbusTcpClient, dt: float = 0.02) -> list[int]:
+    """Let ``dt`` of simulated time pass and read the image of the new instant: a
     trajectory sampled in simulated time, however busy the machine is."""
-    if bench.clock.speed:
-        bench.clock.set_speed(0.0)
-    t0 = uptime_s(read_all(c))
-    bench.clock.advance(dt)
-    deadline = time.monotonic() + 10.0
-    while True:  # the register image refreshes on its own cycle
-        regs = read_all(c)
-        if uptime_s(regs) >= t0 + dt - 0.0015 or time.monotonic() > deadline:
-            return regs
-        time.sleep(0.001)
+    bench.sleep(dt)
+    return read_all(c)
 
 
 def bit(base: int, mask: int) -> Callable[[list[int]], bool]:
     return lambda regs: bool(regs[base + STATUS] & mask)
 
 
-def enable_and_home(c: ModbusTcpClient) -> list[int]:
+def enable_and_home(bench: SimBench, c: ModbusTcpClient) -> list[int]:
     for base in (OUTER, INNER):
         assert not write(c, base + CONTROL, [ENABLE]).isError()
     for base in (OUTER, INNER):
         accepted(c, base, HOME)
-    return wait_for(c, lambda r: bool(r[SYS_STATUS] & ALL_HOMED), what="both homed")
+    return wait_for(bench, c, lambda r: bool(r[SYS_STATUS] & ALL_HOMED), what="both homed")
 
 
 def exc_code(r: Any) -> int | None:
@@ -194,7 +164,7 @@ def pos_close(a: float, b: float, tol: float = 1e-3) -> bool:
 # --- identity, status, heartbeat ------------------------------------------------------------
 
 
-def test_map_version_maxima_and_power_on_state(client: ModbusTcpClient) -> None:
+def test_map_version_maxima_and_power_on_state(bench: SimBench, client: ModbusTcpClient) -> None:
     regs = read_all(client)
     assert regs[MAP_VERSION] == 1
     assert f32(regs, OUTER + MAX_RATE) == 1200.0 and f32(regs, OUTER + MAX_ACC) == 1200.0
@@ -206,58 +176,60 @@ def test_map_version_maxima_and_power_on_state(client: ModbusTcpClient) -> None:
     for base in (OUTER, INNER):
         assert regs[base + STATUS] & (ENABLED | HOMED | MOVING) == 0
         assert f32(regs, base + ACT_POS) == 0.0  # reads 0 where it powered up
-    later = wait_for(client, lambda r: r[HEARTBEAT] != regs[HEARTBEAT], what="heartbeat")
+    later = wait_for(bench, client, lambda r: r[HEARTBEAT] != regs[HEARTBEAT], what="heartbeat")
     assert uptime_s(later) > uptime_s(regs)
 
 
 # --- homing, moves, rate --------------------------------------------------------------------
 
 
-def test_homing_sets_homed_and_position_zero(bench: Bench, client: ModbusTcpClient) -> None:
+def test_homing_sets_homed_and_position_zero(bench: SimBench, client: ModbusTcpClient) -> None:
     write(client, OUTER + CONTROL, [ENABLE])
     seq, regs = command(client, OUTER, ABSOLUTE, target=90.0)
     assert regs[OUTER + ACK] != seq and regs[OUTER + REJECT] == Reject.NOT_HOMED
     accepted(client, OUTER, HOME)
     regs = read_all(client)
     assert regs[OUTER + STATUS] & HOMING and regs[OUTER + ACTIVE] == HOME
-    regs = wait_for(client, bit(OUTER, HOMED), what="outer homed")
+    regs = wait_for(bench, client, bit(OUTER, HOMED), what="outer homed")
     assert not regs[OUTER + STATUS] & HOMING and regs[OUTER + ACTIVE] == OFF
     assert pos_close(f32(regs, OUTER + ACT_POS), 0.0)
     assert 0.0 <= f32(regs, OUTER + ACT_POS) < 360.0
     write(client, INNER + CONTROL, [ENABLE])
     accepted(client, INNER, HOME)
-    regs = wait_for(client, lambda r: bool(r[SYS_STATUS] & ALL_HOMED), what="both homed")
+    regs = wait_for(bench, client, lambda r: bool(r[SYS_STATUS] & ALL_HOMED), what="both homed")
     assert abs(f32(regs, INNER + ACT_POS)) < 1e-6
     outer_true, inner_true = bench.motion.angles_at(bench.clock.now())
     assert pos_close(outer_true, 0.0, 1e-9) and abs(inner_true) < 1e-9  # home = encoder index
 
 
-def test_absolute_move_reaches_target_and_sets_in_position(client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_absolute_move_reaches_target_and_sets_in_position(bench: SimBench,
+                                                           client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     regs = accepted(client, OUTER, ABSOLUTE, target=90.0, rate_limit=90.0, accel=180.0)
     assert regs[OUTER + STATUS] & MOVING and not regs[OUTER + STATUS] & IN_POS
     accepted(client, INNER, ABSOLUTE, target=-45.5)
-    regs = wait_for(client, lambda r: bool(r[OUTER + STATUS] & r[INNER + STATUS] & IN_POS),
+    regs = wait_for(bench, client, lambda r: bool(r[OUTER + STATUS] & r[INNER + STATUS] & IN_POS),
                     what="both in position")
     assert f32(regs, OUTER + ACT_POS) == 90.0 and f32(regs, INNER + ACT_POS) == -45.5
     assert regs[OUTER + ACTIVE] == ABSOLUTE and not regs[SYS_STATUS] & (1 << 9)  # not MOVING
 
 
-def test_outer_takes_shortest_way_or_commanded_direction(client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_outer_takes_shortest_way_or_commanded_direction(bench: SimBench,
+                                                        client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     accepted(client, OUTER, ABSOLUTE, target=10.0)
-    wait_for(client, bit(OUTER, IN_POS))
+    wait_for(bench, client, bit(OUTER, IN_POS))
     for target, direction, sign in ((350.0, 0, -1.0), (20.0, 2, -1.0), (0.0, 1, 1.0)):
         accepted(client, OUTER, ABSOLUTE, target=target, direction=direction, rate_limit=30.0,
                  accel=30.0)
-        regs = wait_for(client, lambda r: f32(r, OUTER + ACT_RATE) != 0.0, what="motion")
+        regs = wait_for(bench, client, lambda r: f32(r, OUTER + ACT_RATE) != 0.0, what="motion")
         assert math.copysign(1.0, f32(regs, OUTER + ACT_RATE)) == sign, (target, direction)
-        regs = wait_for(client, bit(OUTER, IN_POS), what=f"in position at {target}")
+        regs = wait_for(bench, client, bit(OUTER, IN_POS), what=f"in position at {target}")
         assert pos_close(f32(regs, OUTER + ACT_POS), target)
 
 
-def test_relative_move_and_outer_position_wraps(bench: Bench, client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_relative_move_and_outer_position_wraps(bench: SimBench, client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     accepted(client, OUTER, RELATIVE, dist=370.0, rate_limit=180.0, accel=360.0)
     seen = []
     regs = stepped(bench, client, 0.05)
@@ -268,14 +240,14 @@ def test_relative_move_and_outer_position_wraps(bench: Bench, client: ModbusTcpC
     assert all(0.0 <= p < 360.0 for p in seen)
     assert any(b < a for a, b in zip(seen, seen[1:], strict=False))  # a positive move wrapped
     assert pos_close(f32(regs, OUTER + ACT_POS), 10.0)
-    bench.clock.set_speed(SPEED)
     accepted(client, OUTER, RELATIVE, dist=-20.0)
-    regs = wait_for(client, bit(OUTER, IN_POS))
+    regs = wait_for(bench, client, bit(OUTER, IN_POS))
     assert pos_close(f32(regs, OUTER + ACT_POS), 350.0) and f32(regs, OUTER + ACT_POS) > 300.0
 
 
-def test_rate_mode_ramps_at_the_acceleration_limit(bench: Bench, client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_rate_mode_ramps_at_the_acceleration_limit(bench: SimBench,
+                                                   client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     rate, accel = 1146.0, 1200.0  # 20 rad/s, reached in 0.955 s
     t_before = uptime_s(read_all(client))
     regs = accepted(client, OUTER, RATE_MODE, rate=rate, rate_limit=1200.0, accel=accel)
@@ -294,19 +266,17 @@ def test_rate_mode_ramps_at_the_acceleration_limit(bench: Bench, client: ModbusT
     assert len(ramp) >= 3, "too few samples on the ramp"
     for t, v in ramp:  # v = accel · (t − t_cmd) with t_cmd in [t_before, t_after]
         assert accel * (t - t_after - 0.001) - 0.01 <= v <= accel * (t - t_before + 0.001) + 0.01
-    bench.clock.set_speed(SPEED)
-    wait_for(client, lambda r: uptime_s(r) > t_at + 0.6, what="0.6 s at rate")
+    wait_for(bench, client, lambda r: uptime_s(r) > t_at + 0.6, what="0.6 s at rate")
     t2 = bench.clock.now()
     a1, a2 = bench.motion.angles_at(t2 - 0.5), bench.motion.angles_at(t2)
     assert pos_close(a2[0] - a1[0], rate * 0.5, 1e-9)  # exact at constant rate
 
 
-def test_stop_decelerates_at_the_acceleration_limit(bench: Bench,
+def test_stop_decelerates_at_the_acceleration_limit(bench: SimBench,
                                                     client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+    enable_and_home(bench, client)
     accepted(client, OUTER, RATE_MODE, rate=600.0, rate_limit=600.0, accel=300.0)
-    wait_for(client, bit(OUTER, AT_RATE))
-    bench.clock.set_speed(0.0)  # from here on simulated time moves only when stepped
+    wait_for(bench, client, bit(OUTER, AT_RATE))
     t_before = uptime_s(read_all(client))
     assert not write(client, OUTER + CONTROL, [STOP]).isError()
     regs = read_all(client)
@@ -323,26 +293,26 @@ def test_stop_decelerates_at_the_acceleration_limit(bench: Bench,
     assert any(100.0 < v < 500.0 for v in rates), "no intermediate rate seen"
 
 
-def test_disable_stops_then_switches_off(client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_disable_stops_then_switches_off(bench: SimBench, client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     accepted(client, OUTER, RATE_MODE, rate=300.0)
-    wait_for(client, bit(OUTER, AT_RATE))
+    wait_for(bench, client, bit(OUTER, AT_RATE))
     write(client, OUTER + CONTROL, [DISABLE])
     seq, regs = command(client, OUTER, RATE_MODE, rate=300.0)
     assert regs[OUTER + ACK] != seq and regs[OUTER + REJECT] == Reject.NOT_ENABLED
-    regs = wait_for(client, lambda r: not r[OUTER + STATUS] & ENABLED, what="disabled")
+    regs = wait_for(bench, client, lambda r: not r[OUTER + STATUS] & ENABLED, what="disabled")
     assert f32(regs, OUTER + ACT_RATE) == 0.0 and not regs[OUTER + STATUS] & MOVING
 
 
 # --- safety chain, watchdog -----------------------------------------------------------------
 
 
-def test_estop_stops_both_axes_at_once_and_needs_a_reset(bench: Bench,
+def test_estop_stops_both_axes_at_once_and_needs_a_reset(bench: SimBench,
                                                          client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+    enable_and_home(bench, client)
     accepted(client, OUTER, RATE_MODE, rate=500.0, rate_limit=600.0)
     accepted(client, INNER, RATE_MODE, rate=20.0)
-    wait_for(client, lambda r: bool(r[OUTER + STATUS] & r[INNER + STATUS] & AT_RATE))
+    wait_for(bench, client, lambda r: bool(r[OUTER + STATUS] & r[INNER + STATUS] & AT_RATE))
     bench.call(bench.sim.inject, "estop")
     regs = read_all(client)
     assert regs[SYS_STATUS] & (ESTOP_OPEN | ESTOP_PRESSED) == ESTOP_OPEN | ESTOP_PRESSED
@@ -351,8 +321,7 @@ def test_estop_stops_both_axes_at_once_and_needs_a_reset(bench: Bench,
         assert f32(regs, base + ACT_RATE) == 0.0
         assert not regs[base + STATUS] & (ENABLED | MOVING)
     t1 = bench.clock.now()
-    while bench.clock.now() < t1 + 0.5:  # half a simulated second later: not a hair moved
-        time.sleep(0.002)
+    bench.sleep(0.5)  # half a simulated second later: not a hair moved
     assert bench.motion.angles_at(bench.clock.now()) == bench.motion.angles_at(t1)
     write(client, OUTER + CONTROL, [ENABLE])
     regs = read_all(client)
@@ -371,73 +340,67 @@ def test_estop_stops_both_axes_at_once_and_needs_a_reset(bench: Bench,
     assert not regs[OUTER + STATUS] & REJECTED
 
 
-def test_interlock_stops_and_refuses_motion(bench: Bench, client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_interlock_stops_and_refuses_motion(bench: SimBench, client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     accepted(client, OUTER, RATE_MODE, rate=200.0, accel=100.0)
-    wait_for(client, bit(OUTER, AT_RATE))
+    wait_for(bench, client, bit(OUTER, AT_RATE))
     bench.call(bench.sim.inject, "interlock")
     regs = read_all(client)
     assert regs[SYS_STATUS] & INTERLOCK and not regs[SYS_STATUS] & READY
     assert regs[OUTER + STATUS] & MOVING  # a controlled stop (2 s), not an e-stop
-    wait_for(client, lambda r: not r[OUTER + STATUS] & MOVING, what="stopped")
+    wait_for(bench, client, lambda r: not r[OUTER + STATUS] & MOVING, what="stopped")
     seq, regs = command(client, INNER, ABSOLUTE, target=10.0)
     assert regs[INNER + ACK] != seq and regs[INNER + REJECT] == Reject.INTERLOCK_OPEN
     assert regs[INNER + STATUS] & REJECTED and regs[INNER + STATUS] & ENABLED
     bench.call(bench.sim.clear, "interlock")
     regs = accepted(client, INNER, ABSOLUTE, target=10.0)
     assert not regs[INNER + STATUS] & REJECTED and regs[INNER + REJECT] == 0
-    wait_for(client, bit(INNER, IN_POS))
+    wait_for(bench, client, bit(INNER, IN_POS))
 
 
-def test_watchdog_trips_when_keepalive_stops_while_moving() -> None:
-    """On a clock stepped by hand: keep-alives every 5 s hold a 10 s watchdog off for 20 s;
-    after the last one it trips at 10 s, not a tick before (whatever the machine's load)."""
-    bench = Bench(speed=0.0)
-    clock = bench.clock
-    c = ModbusTcpClient("127.0.0.1", port=bench.port, timeout=1.0, retries=1)
-    try:
-        assert c.connect()
-        for base in (OUTER, INNER):
-            assert not write(c, base + CONTROL, [ENABLE]).isError()
-            accepted(c, base, HOME)
-        clock.advance(120.0)
-        assert read_all(c)[SYS_STATUS] & ALL_HOMED
-        assert not write(c, WATCHDOG_MS, [10000]).isError()
-        assert read_all(c)[WATCHDOG_MS] == 10000
-        accepted(c, OUTER, RATE_MODE, rate=100.0)
-        for n in range(1, 5):  # 20 s simulated, twice the timeout
-            assert not write(c, KEEPALIVE, [n]).isError()
-            clock.advance(5.0)
-            assert not read_all(c)[SYS_STATUS] & WD_TRIPPED
-        assert not write(c, KEEPALIVE, [5]).isError()
-        last_keepalive = uptime_s(read_all(c))
-        clock.advance(9.99)
-        assert not read_all(c)[SYS_STATUS] & WD_TRIPPED  # not before the timeout
-        clock.advance(0.02)
-        regs = read_all(c)
-        assert regs[SYS_STATUS] & WD_TRIPPED
-        assert 10.0 - 0.002 <= uptime_s(regs) - last_keepalive <= 10.0 + 0.03
-        assert regs[OUTER + STATUS] & ENABLED and not regs[SYS_STATUS] & READY
-        clock.advance(30.0)
-        assert not read_all(c)[OUTER + STATUS] & MOVING  # stopped after the trip
-        seq, regs = command(c, OUTER, RATE_MODE, rate=100.0)
-        assert regs[OUTER + ACK] != seq and regs[OUTER + REJECT] == Reject.WATCHDOG_TRIPPED
-        write(c, SYS_CONTROL, [FAULT_RESET])
+def test_watchdog_trips_when_keepalive_stops_while_moving(bench: SimBench,
+                                                        client: ModbusTcpClient) -> None:
+    """Keep-alives every 5 s hold a 10 s watchdog off for 20 s; after the last one it trips
+    at 10 s, not a tick before (simulated time: whatever the machine's load)."""
+    c = client
+    for base in (OUTER, INNER):
+        assert not write(c, base + CONTROL, [ENABLE]).isError()
+        accepted(c, base, HOME)
+    bench.sleep(120.0)
+    assert read_all(c)[SYS_STATUS] & ALL_HOMED
+    assert not write(c, WATCHDOG_MS, [10000]).isError()
+    assert read_all(c)[WATCHDOG_MS] == 10000
+    accepted(c, OUTER, RATE_MODE, rate=100.0)
+    for n in range(1, 5):  # 20 s simulated, twice the timeout
+        assert not write(c, KEEPALIVE, [n]).isError()
+        bench.sleep(5.0)
         assert not read_all(c)[SYS_STATUS] & WD_TRIPPED
-        accepted(c, OUTER, OFF)
-    finally:
-        c.close()
-        bench.close()
+    assert not write(c, KEEPALIVE, [5]).isError()
+    last_keepalive = uptime_s(read_all(c))
+    bench.sleep(9.99)
+    assert not read_all(c)[SYS_STATUS] & WD_TRIPPED  # not before the timeout
+    bench.sleep(0.02)
+    regs = read_all(c)
+    assert regs[SYS_STATUS] & WD_TRIPPED
+    assert 10.0 - 0.002 <= uptime_s(regs) - last_keepalive <= 10.0 + 0.03
+    assert regs[OUTER + STATUS] & ENABLED and not regs[SYS_STATUS] & READY
+    bench.sleep(30.0)
+    assert not read_all(c)[OUTER + STATUS] & MOVING  # stopped after the trip
+    seq, regs = command(c, OUTER, RATE_MODE, rate=100.0)
+    assert regs[OUTER + ACK] != seq and regs[OUTER + REJECT] == Reject.WATCHDOG_TRIPPED
+    write(c, SYS_CONTROL, [FAULT_RESET])
+    assert not read_all(c)[SYS_STATUS] & WD_TRIPPED
+    accepted(c, OUTER, OFF)
 
 
 # --- command interface ----------------------------------------------------------------------
 
 
-def test_sequence_number_ack_and_reject(client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_sequence_number_ack_and_reject(bench: SimBench, client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     regs = accepted(client, OUTER, RELATIVE, dist=90.0)
     seq = regs[OUTER + SEQ]
-    wait_for(client, bit(OUTER, IN_POS))
+    wait_for(bench, client, bit(OUTER, IN_POS))
     assert not write(client, OUTER + SEQ, [seq]).isError()  # same number again: no new move
     regs = read_all(client)
     assert regs[OUTER + STATUS] & IN_POS and pos_close(f32(regs, OUTER + ACT_POS), 90.0)
@@ -454,8 +417,8 @@ def test_sequence_number_ack_and_reject(client: ModbusTcpClient) -> None:
     assert regs[OUTER + ACK] == 0 and regs[OUTER + SEQ] == 0
 
 
-def test_inner_soft_limits(client: ModbusTcpClient) -> None:
-    enable_and_home(client)
+def test_inner_soft_limits(bench: SimBench, client: ModbusTcpClient) -> None:
+    enable_and_home(bench, client)
     before = read_all(client)[INNER + TARGET:INNER + TARGET + 2]
     r = write(client, INNER + TARGET, w32(190.0))
     assert exc_code(r) == ILLEGAL_VALUE
@@ -469,13 +432,13 @@ def test_inner_soft_limits(client: ModbusTcpClient) -> None:
     seq, regs = command(client, INNER, RELATIVE, dist=50.0)
     assert regs[INNER + ACK] != seq and regs[INNER + REJECT] == Reject.OUT_OF_TRAVEL
     accepted(client, INNER, RATE_MODE, rate=25.0)
-    regs = wait_for(client, bit(INNER, AT_LIMIT), what="at limit")
+    regs = wait_for(bench, client, bit(INNER, AT_LIMIT), what="at limit")
     assert regs[INNER + STATUS] & AT_MAX and not regs[INNER + STATUS] & (AT_MIN | MOVING)
     assert f32(regs, INNER + ACT_POS) == 40.0 and regs[INNER + ACTIVE] == OFF
     seq, regs = command(client, INNER, RATE_MODE, rate=25.0)
     assert regs[INNER + ACK] != seq and regs[INNER + REJECT] == Reject.AT_LIMIT
     accepted(client, INNER, RATE_MODE, rate=-25.0)  # away from the limit is fine
-    regs = wait_for(client, bit(INNER, AT_MIN), what="at min limit")
+    regs = wait_for(bench, client, bit(INNER, AT_MIN), what="at min limit")
     assert f32(regs, INNER + ACT_POS) == -30.0
 
 
@@ -526,21 +489,21 @@ def test_other_tables_and_unmapped_reads(client: ModbusTcpClient) -> None:
 # --- transports and injected faults ---------------------------------------------------------
 
 
-def test_rtu_framing_over_tcp(bench: Bench) -> None:
+def test_rtu_framing_over_tcp(bench: SimBench) -> None:
     port = bench.run(bench.sim.start_rtu_tcp())
     c = ModbusTcpClient("127.0.0.1", port=port, framer=FramerType.RTU, timeout=1.0, retries=1)
     try:
         assert c.connect()
         assert read_all(c)[MAP_VERSION] == 1
-        enable_and_home(c)
+        enable_and_home(bench, c)
         accepted(c, INNER, ABSOLUTE, target=30.0)
-        regs = wait_for(c, bit(INNER, IN_POS))
+        regs = wait_for(bench, c, bit(INNER, IN_POS))
         assert f32(regs, INNER + ACT_POS) == 30.0
     finally:
         c.close()
 
 
-def test_rtu_on_a_serial_device(bench: Bench) -> None:
+def test_rtu_on_a_serial_device(bench: SimBench) -> None:
     path = bench.run(bench.sim.start_rtu_pty())
     assert path.startswith("/dev/")
     c = ModbusSerialClient(path, framer=FramerType.RTU, baudrate=19200, timeout=0.5, retries=0)
@@ -557,7 +520,7 @@ def test_rtu_on_a_serial_device(bench: Bench) -> None:
         c.close()
 
 
-def test_link_drop_times_out_and_recovers(bench: Bench) -> None:
+def test_link_drop_times_out_and_recovers(bench: SimBench) -> None:
     c = ModbusTcpClient("127.0.0.1", port=bench.port, timeout=0.3, retries=0)
     try:
         assert c.connect()
@@ -568,35 +531,40 @@ def test_link_drop_times_out_and_recovers(bench: Bench) -> None:
         with pytest.raises(ModbusIOException):  # a write that never arrives
             c.write_registers(OUTER + CONTROL, [ENABLE], device_id=1)
         bench.call(bench.sim.clear, "link_drop")
-        regs = read_until_answered(c)
+        regs = read_until_answered(bench, c)
         assert not regs[OUTER + STATUS] & ENABLED  # the lost write had no effect
-        bench.call(bench.sim.inject, "link_drop", duration_s=8.0)  # 0.2 s wall
+        bench.call(bench.sim.inject, "link_drop", duration_s=1.0)  # simulated seconds
         with pytest.raises(ModbusIOException):
             c.read_holding_registers(0, count=1, device_id=1)
-        assert read_until_answered(c)[MAP_VERSION] == 1
+        dropped = bench.clock.now()
+        assert read_until_answered(bench, c)[MAP_VERSION] == 1
+        assert bench.clock.now() - dropped >= 1.0  # not before the drop's end
     finally:
         c.close()
 
 
-def read_until_answered(c: ModbusTcpClient, timeout_s: float = 5.0) -> list[int]:
-    deadline = time.monotonic() + timeout_s
+def read_until_answered(bench: SimBench, c: ModbusTcpClient, timeout_s: float = 5.0
+                        ) -> list[int]:
+    """Read until the link answers, trying every 0.25 s of simulated time (each try that
+    gets no reply costs the client's timeout in wall time)."""
+    deadline = bench.clock.now() + timeout_s
     while True:
         try:
             return read_all(c)
         except ModbusIOException:
-            if time.monotonic() > deadline:
+            if bench.clock.now() > deadline:
                 raise
-            time.sleep(0.02)
+            bench.sleep(0.25)
 
 
 @pytest.mark.parametrize(("fault", "code"), [("stall", 2), ("following_error", 1)])
-def test_stall_and_following_error_fault_the_axis(bench: Bench, client: ModbusTcpClient,
+def test_stall_and_following_error_fault_the_axis(bench: SimBench, client: ModbusTcpClient,
                                                   fault: str, code: int) -> None:
-    enable_and_home(client)
+    enable_and_home(bench, client)
     accepted(client, OUTER, RATE_MODE, rate=100.0)
-    wait_for(client, bit(OUTER, AT_RATE))
+    wait_for(bench, client, bit(OUTER, AT_RATE))
     bench.call(bench.sim.inject, fault, axis="outer")
-    regs = wait_for(client, lambda r: bool(r[SYS_STATUS] & FAULT), what="fault")
+    regs = wait_for(bench, client, lambda r: bool(r[SYS_STATUS] & FAULT), what="fault")
     assert regs[FAULT_CODE] == code and regs[FAULT_AXIS] == 1 and regs[OUTER + AX_FAULT] == code
     assert regs[OUTER + STATUS] & AX_FAULTED and not regs[OUTER + STATUS] & ENABLED
     assert f32(regs, OUTER + ACT_RATE) == 0.0 and not regs[SYS_STATUS] & READY
@@ -610,21 +578,20 @@ def test_stall_and_following_error_fault_the_axis(bench: Bench, client: ModbusTc
     assert regs[FAULT_CODE] == 0 and not regs[SYS_STATUS] & FAULT
     assert regs[OUTER + STATUS] & ENABLED and regs[SYS_STATUS] & READY
     accepted(client, OUTER, RATE_MODE, rate=100.0)
-    wait_for(client, bit(OUTER, AT_RATE))
+    wait_for(bench, client, bit(OUTER, AT_RATE))
 
 
-def test_two_simulators_in_one_process_are_independent(bench: Bench,
+def test_two_simulators_in_one_process_are_independent(bench: SimBench,
                                                        client: ModbusTcpClient) -> None:
-    other = Bench()
-    c2 = ModbusTcpClient("127.0.0.1", port=other.port, timeout=1.0, retries=1)
-    try:
-        assert c2.connect() and other.port != bench.port
-        write(client, OUTER + CONTROL, [ENABLE])
-        assert read_all(client)[OUTER + STATUS] & ENABLED
-        assert not read_all(c2)[OUTER + STATUS] & ENABLED
-    finally:
-        c2.close()
-        other.close()
+    with SimBench() as other:
+        c2 = ModbusTcpClient("127.0.0.1", port=other.port, timeout=1.0, retries=1)
+        try:
+            assert c2.connect() and other.port != bench.port
+            write(client, OUTER + CONTROL, [ENABLE])
+            assert read_all(client)[OUTER + STATUS] & ENABLED
+            assert not read_all(c2)[OUTER + STATUS] & ENABLED
+        finally:
+            c2.close()
 
 
 # --- the motion model on its own ------------------------------------------------------------
@@ -667,7 +634,9 @@ def mbpoll(*args: str) -> str:
 
 
 @needs_mbpoll
-def test_mbpoll_reads_the_map_over_tcp(bench: Bench) -> None:
+@pytest.mark.realtime
+@pytest.mark.subprocess
+def test_mbpoll_reads_the_map_over_tcp(bench: SimBench) -> None:
     # mbpoll counts references from 1 by default: reference 1 is PDU address 0
     out = mbpoll("-m", "tcp", "-a", "1", "-r", "1", "-c", "1", "-t", "4", "-1",
                  "-p", str(bench.port), "127.0.0.1")
@@ -678,7 +647,9 @@ def test_mbpoll_reads_the_map_over_tcp(bench: Bench) -> None:
 
 
 @needs_mbpoll
-def test_mbpoll_reads_the_map_over_the_serial_device(bench: Bench) -> None:
+@pytest.mark.realtime
+@pytest.mark.subprocess
+def test_mbpoll_reads_the_map_over_the_serial_device(bench: SimBench) -> None:
     path = bench.run(bench.sim.start_rtu_pty())
     out = mbpoll("-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-r", "0",
                  "-c", "1", "-t", "4", "-1", "-o", "1", path)
