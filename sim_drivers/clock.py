@@ -8,6 +8,7 @@ code is written against the ``bench.clock.Clock`` port and runs on either.
 
 from __future__ import annotations
 
+import math
 import threading
 from typing import Protocol
 
@@ -35,3 +36,14 @@ class TableAngles(Protocol):
     def angles_at(self, sim_t: float) -> tuple[float, float]:
         """(outer_deg, inner_deg) at simulated time ``sim_t`` (advancing the motion)."""
         ...
+
+
+def device_ticks(t_s: float, per_s: float) -> int:
+    """Whole ticks (``per_s`` a second: 1000 for ms, 10⁶ for µs) of a device clock at
+    simulated time ``t_s``.
+
+    A time on the lock-step grid (k ms) is a float a few ulp either side of k ms, and a
+    plain floor would lose a tick at whichever boundaries happen to round low; so a time
+    within 4 ulp below a boundary counts as on it (the product carries two roundings)."""
+    x = t_s * per_s
+    return math.floor(x + 4.0 * math.ulp(x))

@@ -19,7 +19,6 @@ let tests check a host's statistics exactly.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import select
 import threading
@@ -33,7 +32,7 @@ import numpy as np
 
 from bench.clock import DEVICE, Clock, ClockThread, sleep_until
 from sim_drivers import sensor_protocol as sp
-from sim_drivers.clock import TableAngles
+from sim_drivers.clock import TableAngles, device_ticks
 from sim_drivers.sensor_physics import SensorPhysics
 
 MAX_BATCH = 256  # frames sampled and written in one go when the emitter is late
@@ -298,7 +297,7 @@ class SensorSubSimulator:
         streams on at the same rate without sending STARTED (firmware that restores its
         state), else it comes up silent at 20 Hz."""
         with self._lock:
-            now_us = math.floor(self.clock.now() * 1e6)
+            now_us = device_ticks(self.clock.now(), 1e6)
             self._n["resets"] += 1
             self._seq = 0
             self._clock0_us = now_us
@@ -354,7 +353,7 @@ class SensorSubSimulator:
         if self._streaming:
             return
         self._streaming = True
-        self._next_us = math.floor(self.clock.now() * 1e6) + 1
+        self._next_us = device_ticks(self.clock.now(), 1e6) + 1
         self._sampled_since_start = False
         self._pending_flags |= sp.Status.STREAM_START
         self._wake.set()
@@ -392,7 +391,7 @@ class SensorSubSimulator:
     def _emit_due(self) -> None:
         """Sample and write every frame that is due (at most MAX_BATCH)."""
         period = 10**6 // self._rate
-        now_us = math.floor(self.clock.now() * 1e6)
+        now_us = device_ticks(self.clock.now(), 1e6)
         n = min((now_us - self._next_us) // period + 1, MAX_BATCH)
         if n < 1:
             return

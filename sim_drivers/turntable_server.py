@@ -44,7 +44,7 @@ from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.register_map import MAX_READ_REGISTERS, AxisMap, Field, RegisterMap, load_map
-from sim_drivers.clock import SimClock
+from sim_drivers.clock import SimClock, device_ticks
 from sim_drivers.motion import (
     AxisId,
     AxisSpec,
@@ -824,7 +824,7 @@ class TurntableSimulator:
         }))
         img.set_raw(sys_regs["fault_code"], codes.fault[s.first_fault])
         img.set_raw(sys_regs["fault_axis"], codes.fault_axis.get(s.first_fault_axis, 0))
-        ms = math.floor(s.t * 1000.0)  # the device clock, in whole ms
+        ms = device_ticks(s.t, 1000)  # the device clock, in whole ms
         if "heartbeat" in sys_regs:
             img.set_raw(sys_regs["heartbeat"], ms // 10)  # one tick per 10 ms
         if "uptime" in sys_regs:
