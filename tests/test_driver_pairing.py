@@ -5,23 +5,26 @@ outliers.  The end-to-end tests run the simulated sub on a pty with a ``MotionMo
 table, driven directly (no Modbus); the recorder reads the model's snapshot as the Modbus
 register map would report it (``UPTIME_MS`` truncated to the ms), and every paired angle is
 compared with ``motion.angles_at(sample time)`` against the per-sample bound of
-``docs/timing.md``.
+``docs/timing.md``.  They run on the lock-step clock (host, sub and table on one simulated
+time: the same samples in every run, so a figure such as the worst error at 20 rad/s can
+be asserted), except one in real time (marked ``realtime``), where load widens the bounds
+and only the containment is asserted; ``benchmarks/pairing_spin.py`` measures its figure.
 """
 
 from __future__ import annotations
 
-import math
-import time
+import contextlib
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
+from bench.clock import WALL_CLOCK, Clock, LockstepClock
 from bench.clock_map import ClockMap, fit_clock, lower_hull
 from bench.geomag import ReferenceField
 from bench.pairing import AngleRecorder, AngleTrack, pair, sub_clock_fit
 from drivers.sensor_sub import Sample, SensorSub
-from sim_drivers.clock import SimClock
+from sim_drivers.clock import SimClock, device_ticks
 from sim_drivers.motion import AxisId, Command, Mode, MotionModel
 from sim_drivers.sensor_physics import SensorPhysics
 from sim_drivers.sensor_sub import SensorSubSimulator
@@ -190,29 +193,42 @@ def test_the_recorder_thread_polls_at_its_period_and_survives_read_errors():
             raise TimeoutError("modbus read timed out")
         return 10.0, 0.0, None  # no device clock: the host bracket stands in
 
-    with AngleRecorder(read, period_s=0.01) as rec:
-        deadline = time.monotonic() + DEADLINE_S
+    clock = LockstepClock()
+    with clock.actor(), AngleRecorder(read, period_s=0.01, clock=clock) as rec:
+        deadline = clock.now() + DEADLINE_S
         while len(rec) < 20:
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
+            assert clock.now() < deadline
+            clock.sleep(0.01)
     assert rec.errors >= 4 and isinstance(rec.last_error, TimeoutError)
     tr = rec.track()
-    assert np.median(np.diff(tr.table_time_s)) == pytest.approx(0.01, abs=0.004)
+    steps = np.diff(tr.table_time_s) / 0.01
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)  # on the period's grid
+    assert set(np.round(steps)) == {1.0, 2.0}  # a failed read leaves one gap
     assert tr.clock.rate == pytest.approx(1.0, abs=1e-6)
 
 
 # --- end to end: the simulated sub and a turning table ---------------------------------
 
 class Bench:
-    """The simulated sub on a pty, its table a MotionModel (starting at rest at 0°)."""
+    """The simulated sub on a pty, its table a MotionModel (starting at rest at 0°): on the
+    lock-step clock (the caller's thread one of its actors), or with ``speed`` on a
+    ``SimClock`` that many times faster than the host's wall clock."""
 
-    def __init__(self, speed: float, rate_hz: int, seed: int = 0) -> None:
-        self.clock = SimClock(speed)
+    def __init__(self, rate_hz: int, seed: int = 0, speed: float | None = None) -> None:
+        self.clock: Clock = LockstepClock() if speed is None else SimClock(speed)
+        self.host: Clock = self.clock if speed is None else WALL_CLOCK
+        self.speed = speed or 1.0
+        self._actor = contextlib.ExitStack()
+        self._actor.enter_context(self.host.actor())
         self.motion = MotionModel(self.clock)
         self.motion.enable(AxisId.OUTER)
         self.sim = SensorSubSimulator(self.clock, self.motion,
                                       SensorPhysics(reference=REF, seed=seed), rate_hz=rate_hz)
-        self.sub = SensorSub(self.sim.start())
+        self.sub = SensorSub(self.sim.start(), clock=self.host)
+
+    def recorder(self) -> AngleRecorder:
+        """The encoder recorder at 20 ms polls, on the host's clock."""
+        return AngleRecorder(self.read_table, 0.02, time_resolution_s=0.001, clock=self.host)
 
     def turn(self, rate_deg_s: float) -> None:
         self.steady_from_s = self.clock.now() + abs(rate_deg_s) / 1200.0  # after the ramp
@@ -223,17 +239,18 @@ class Bench:
     def read_table(self) -> tuple[float, float, float]:
         """What one Modbus read of the map gives: ACT_POS of both axes and UPTIME_MS."""
         s = self.motion.snapshot()
-        return s.outer.position_deg, s.inner.position_deg, math.floor(s.t * 1000.0) / 1000.0
+        return s.outer.position_deg, s.inner.position_deg, device_ticks(s.t, 1000) / 1000.0
 
-    def stream(self, recorder: AngleRecorder, wall_s: float, turn_at_s: float,
+    def stream(self, recorder: AngleRecorder, host_s: float, turn_at_s: float,
                rate_deg_s: float) -> list[Sample]:
-        """Stream for ``wall_s``; the table starts turning ``turn_at_s`` into it."""
+        """Stream for ``host_s`` of the host's time; the table starts turning ``turn_at_s``
+        into it."""
         samples: list[Sample] = []
         self.wait_polls(recorder, 2)  # every sample needs a poll interval before it
         self.sub.start_streaming()
-        t0 = time.monotonic()
+        t0 = self.host.now()
         turning = False
-        while (now := time.monotonic()) < t0 + wall_s:
+        while (now := self.host.now()) < t0 + host_s:
             if not turning and now >= t0 + turn_at_s:
                 self.turn(rate_deg_s)
                 turning = True
@@ -243,24 +260,26 @@ class Bench:
         self.wait_polls(recorder, len(recorder) + 2)  # and one after it
         return samples
 
-    @staticmethod
-    def wait_polls(recorder: AngleRecorder, n: int) -> None:
-        deadline = time.monotonic() + DEADLINE_S
+    def wait_polls(self, recorder: AngleRecorder, n: int) -> None:
+        deadline = self.host.now() + DEADLINE_S
         while len(recorder) < n:
-            assert time.monotonic() < deadline, "the recorder stopped polling"
-            time.sleep(recorder.period_s / 4)
+            assert self.host.now() < deadline, "the recorder stopped polling"
+            self.host.sleep(recorder.period_s / 4)
 
     def close(self) -> None:
-        self.sub.close()
-        self.sim.stop()
+        try:
+            self.sub.close()
+            self.sim.stop()
+        finally:
+            self._actor.close()
 
 
 @pytest.fixture
 def make_bench() -> Iterator:
     made: list[Bench] = []
 
-    def make(*args: int | float) -> Bench:
-        made.append(Bench(*args))
+    def make(*args: int, **kwargs: float) -> Bench:
+        made.append(Bench(*args, **kwargs))
         return made[-1]
 
     yield make
@@ -279,7 +298,7 @@ def check_pairing(bench: Bench, samples: list[Sample], recorder: AngleRecorder) 
     err = wrap180(p.outer_deg - truth)
     assert p.valid.all() and len(samples) > 50
     assert np.all(np.abs(err) <= p.angle_uncertainty_deg)
-    poll_s = recorder.period_s * bench.clock.speed
+    poll_s = recorder.period_s * bench.speed
     steady = p.table_time_s > bench.steady_from_s + 2 * poll_s
     assert steady.sum() > 50
     inner = np.array([bench.motion.angles_at(s.device_time_s)[1] for s in samples])
@@ -288,23 +307,37 @@ def check_pairing(bench: Bench, samples: list[Sample], recorder: AngleRecorder) 
 
 
 def test_paired_angles_match_the_table_at_6_deg_s_across_the_360_wrap(make_bench):
-    bench = make_bench(20.0, 20)
-    with AngleRecorder(bench.read_table, 0.02, time_resolution_s=0.001) as rec:
-        samples = bench.stream(rec, 1.5, 0.3, -6.0)  # at rest, then backwards through 360
+    bench = make_bench(20)
+    with bench.recorder() as rec:
+        samples = bench.stream(rec, 30.0, 6.0, -6.0)  # at rest, then backwards through 360
     err = check_pairing(bench, samples, rec)
     p = pair(samples, rec)
     assert p.outer_deg[0] == 0.0 and np.max(p.outer_deg) > 359.0
     assert p.outer_unwrapped_deg[-1] < -100.0  # unwrapped: no jump at the wrap
     assert np.all(np.diff(p.outer_unwrapped_deg) <= 0.0)
     fit = sub_clock_fit(samples)
-    assert 1.0 / fit.rate == pytest.approx(20.0, rel=1e-3)  # the simulator's speed
-    assert 1.0 / rec.track().clock.rate == pytest.approx(20.0, rel=1e-4)
+    assert 1.0 / fit.rate == pytest.approx(1.0, rel=1e-6)  # one clock for sub and host
+    assert 1.0 / rec.track().clock.rate == pytest.approx(1.0, rel=1e-6)
     assert np.max(np.abs(err)) > 0.0
 
 
-def test_paired_angles_match_a_20_rad_s_spin_in_real_time(make_bench):
-    bench = make_bench(1.0, 100)  # 20 rad/s; the spin-up at 1200°/s² takes 0.95 s
-    with AngleRecorder(bench.read_table, 0.02, time_resolution_s=0.001) as rec:
+def test_paired_angles_match_a_20_rad_s_spin_within_2_degrees(make_bench):
+    """The figure at 20 rad/s, 100 Hz and 20 ms polls (docs/timing.md), in lock-step: the
+    brackets carry no load, so it is the pairing's own error."""
+    bench = make_bench(100)  # the spin-up at 1200°/s² takes 0.95 s
+    with bench.recorder() as rec:
         samples = bench.stream(rec, 1.6, 0.0, 1146.0)
     err = check_pairing(bench, samples, rec)
     assert np.max(np.abs(err)) < 2.0
+
+
+@pytest.mark.realtime
+def test_paired_angles_match_a_20_rad_s_spin_in_real_time(make_bench):
+    """In real time the host's polls and reads are late by whatever the machine's load
+    makes them; every sample's bound, measured from the polls' own brackets, widens with
+    it, so the truth must be inside each bound at any load.  How large the error gets is
+    a figure of the machine: benchmarks/pairing_spin.py."""
+    bench = make_bench(100, speed=1.0)
+    with bench.recorder() as rec:
+        samples = bench.stream(rec, 1.6, 0.0, 1146.0)
+    check_pairing(bench, samples, rec)
