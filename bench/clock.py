@@ -15,10 +15,19 @@ Two kinds of clock implement it:
   So each actor sees everything due so far, whatever the machine's load: the same seed
   gives the same samples, bit for bit.  Modbus needs no channel: the requesting thread is
   running while it waits for the reply, so time cannot move under a request.
+  Time jumps ahead only for someone who waits for it: a foreground actor waiting with a
+  deadline (a run's thread, a test, a worker).  Background threads (devices, keep-alives,
+  a console's telemetry) run whether anyone waits or not; while they alone have deadlines
+  (a console waiting for its operator), the clock keeps pace with the wall clock instead
+  of racing through simulated time on a whole core.  Pacing only delays the moves, it
+  never changes which one comes next, so a run stays the same.
 
 Code written against the port runs unchanged on both: use ``clock.now()``, ``clock.sleep``,
 ``clock.event()``, ``clock.condition()``, ``clock.thread()`` and, for a byte stream between
 two threads, ``clock.channel(name)`` (``sent`` before writing, ``received`` after handling).
+A periodic poll waits until ``next_multiple(clock, period)``: polls of one period then
+share their instants whenever each started, and every lock-step instant costs a round of
+thread hand-offs.
 """
 
 from __future__ import annotations
@@ -96,8 +105,10 @@ class Clock(Protocol):
     def condition(self, lock: Any = None) -> ClockCondition: ...
 
     def thread(self, target: Callable[..., object], name: str, args: tuple[Any, ...] = (),
-               phase: int = HOST) -> ClockThread:
-        """A daemon thread that may wait on this clock (not started)."""
+               phase: int = HOST, background: bool | None = None) -> ClockThread:
+        """A daemon thread that may wait on this clock (not started).  ``background``
+        (default: the device phase) marks one that runs whether or not anyone waits for
+        it: its deadlines alone do not make a lock-step clock race ahead."""
         ...
 
     def actor(self, phase: int = HOST) -> contextlib.AbstractContextManager[None]:
@@ -105,6 +116,16 @@ class Clock(Protocol):
         ...
 
     def channel(self, name: str) -> Channel: ...
+
+
+def next_multiple(clock: Clock, period_s: float) -> float:
+    """The first whole multiple of ``period_s`` after the clock's present (on a lock-step
+    clock: of the grid step nearest ``period_s``, computed in steps, so that a multiple
+    never lands a hair beside its instant).  Periodic polls that wait for it share their
+    instants whatever moment each of them started at."""
+    if isinstance(clock, LockstepClock):
+        return clock._next_multiple(period_s)
+    return (math.floor(clock.now() / period_s) + 1) * period_s
 
 
 def sleep_until(clock: Clock, t: float, stop: ClockEvent | None = None) -> bool:
@@ -245,7 +266,7 @@ class RealTimeClock:
         return _ScaledCondition(self, lock)
 
     def thread(self, target: Callable[..., object], name: str, args: tuple[Any, ...] = (),
-               phase: int = HOST) -> ClockThread:
+               phase: int = HOST, background: bool | None = None) -> ClockThread:
         return _RealThread(target=target, name=name, args=args, daemon=True)
 
     @contextlib.contextmanager
@@ -282,10 +303,10 @@ class LockstepError(RuntimeError):
 
 
 class _Actor:
-    __slots__ = ("phase", "busy", "name")
+    __slots__ = ("phase", "busy", "name", "background")
 
-    def __init__(self, phase: int, name: str) -> None:
-        self.phase, self.busy, self.name = phase, True, name
+    def __init__(self, phase: int, name: str, background: bool = False) -> None:
+        self.phase, self.busy, self.name, self.background = phase, True, name, background
 
 
 class _Waiter:
@@ -297,13 +318,19 @@ class _Waiter:
         self.woken = self.notified = False
 
 
+_PACER_LINGER_S = 1.0  # wall seconds the pacing thread waits for more work before it ends
+
+
 class LockstepClock:
     """Simulated time that advances only when every actor waits and every channel is read.
 
     ``quantum_s`` is the grid time moves on (1 ms: finer than any device period here).  A
     thread that waits on this clock must be an actor: started by ``thread()``, or inside
     ``with clock.actor():``; waiting from any other thread raises ``LockstepError``, because
-    time could otherwise move while that thread runs.
+    time could otherwise move while that thread runs.  Time jumps to the next deadline at
+    once while a foreground actor waits for one; with only background deadlines ahead it
+    moves at the wall clock's pace (``paced`` counts those moves, ``instants`` all of them:
+    the cost figure of a lock-step run).
     """
 
     lockstep = True
@@ -319,6 +346,12 @@ class LockstepClock:
         self._timed: list[_Waiter] = []  # parked with a deadline (a handful: one per actor)
         self._in_flight = 0  # bytes sent into channels and not yet received
         self._channels: dict[str, _LockstepChannel] = {}
+        self.instants = 0  # how often time moved
+        self.paced = 0  # of which at the wall clock's pace (nobody waited for them)
+        self._pace_anchor: tuple[float, int] | None = None  # (wall, tick) pacing began at
+        self._pace_due: float | None = None  # wall time of the next paced move
+        self._pace_cond = threading.Condition(self._lock)
+        self._pacer: threading.Thread | None = None
 
     @property
     def speed(self) -> float:
@@ -328,6 +361,10 @@ class LockstepClock:
     # --- reading -----------------------------------------------------------------------
     def now(self) -> float:
         return self._tick * self.quantum_s
+
+    def _next_multiple(self, period_s: float) -> float:
+        step = max(1, round(period_s / self.quantum_s))
+        return (self._tick // step + 1) * step * self.quantum_s
 
     def _ticks(self, seconds: float) -> int:
         """Grid steps for a wait of ``seconds``: any positive wait is at least one step (a
@@ -339,8 +376,9 @@ class LockstepClock:
 
     # --- actors ------------------------------------------------------------------------
     def thread(self, target: Callable[..., object], name: str, args: tuple[Any, ...] = (),
-               phase: int = HOST) -> ClockThread:
-        return _LockstepThread(self, target, name, args, phase)
+               phase: int = HOST, background: bool | None = None) -> ClockThread:
+        return _LockstepThread(self, target, name, args, phase,
+                               phase == DEVICE if background is None else background)
 
     @contextlib.contextmanager
     def actor(self, phase: int = HOST) -> Iterator[None]:
@@ -357,8 +395,9 @@ class LockstepClock:
             if registered:
                 self._deregister(me)
 
-    def _register(self, thread: threading.Thread, phase: int) -> None:
-        self._actors[thread] = _Actor(phase, thread.name)
+    def _register(self, thread: threading.Thread, phase: int, background: bool = False
+                  ) -> None:
+        self._actors[thread] = _Actor(phase, thread.name, background)
         self._busy += 1
 
     def _deregister(self, thread: threading.Thread) -> None:
@@ -409,15 +448,59 @@ class LockstepClock:
         if not waiting:
             self._timed = waiting
             return
-        first = min(w.tick for w in waiting)  # type: ignore[type-var]
+        first: int = min(w.tick for w in waiting)  # type: ignore[type-var, assignment]
         if first > self._tick:
+            if not self._may_move_to(first, waiting):
+                return
             self._tick = first
+            self.instants += 1
         due = [w for w in waiting if w.tick <= self._tick]  # type: ignore[operator]
         phase = min(w.actor.phase for w in due)
         for w in due:
             if w.actor.phase == phase:
                 self._wake(w)
         self._timed = [w for w in waiting if not w.woken]
+
+    # --- pacing ----------------------------------------------------------------------
+    def _may_move_to(self, tick: int, waiting: list[_Waiter]) -> bool:
+        """Time may jump to ``tick`` now if a foreground actor waits for a deadline;
+        otherwise only once the wall clock has caught up with it (lock held)."""
+        if any(not w.actor.background for w in waiting):
+            self._pace_anchor = None
+            return True
+        wall = time.monotonic()
+        if self._pace_anchor is None:
+            self._pace_anchor = (wall, self._tick)
+        wall0, tick0 = self._pace_anchor
+        due = wall0 + (tick - tick0) * self.quantum_s
+        if wall >= due:
+            self.paced += 1
+            return True
+        self._pace_due = due
+        if self._pacer is None:
+            self._pacer = threading.Thread(target=self._pace_loop, name="lockstep pacer",
+                                           daemon=True)
+            self._pacer.start()
+        else:
+            self._pace_cond.notify()
+        return False
+
+    def _pace_loop(self) -> None:
+        """Make the paced moves when they fall due; end after a while with none to make."""
+        with self._lock:
+            while True:
+                due = self._pace_due
+                if due is None:
+                    if not self._pace_cond.wait(_PACER_LINGER_S) and self._pace_due is None:
+                        self._pacer = None
+                        return
+                    continue
+                remaining = due - time.monotonic()
+                if remaining > 0:
+                    self._pace_cond.wait(remaining)
+                    continue
+                self._pace_due = None
+                self._advance_if_idle()
 
     def sleep(self, seconds: float) -> None:
         with self._lock:
@@ -451,8 +534,10 @@ class LockstepClock:
         """Who is running and what is in flight (for a stall's diagnosis)."""
         with self._lock:
             busy = [a.name for a in self._actors.values() if a.busy]
+            paced = ", keeping pace with the wall clock" if self._pace_due is not None else ""
             return (f"t={self.now():.3f} s, running: {busy or 'none'}, waiting: "
-                    f"{len(self._timed)} with a deadline, bytes in flight: {self._in_flight}")
+                    f"{len(self._timed)} with a deadline, bytes in flight: {self._in_flight}"
+                    f"{paced}")
 
 
 class _LockstepChannel:
@@ -572,14 +657,15 @@ class _LockstepThread(threading.Thread):
     move before it runs) until its target returns; ``join`` parks the joiner."""
 
     def __init__(self, clock: LockstepClock, target: Callable[..., object], name: str,
-                 args: tuple[Any, ...], phase: int) -> None:
+                 args: tuple[Any, ...], phase: int, background: bool) -> None:
         super().__init__(name=name, daemon=True)
         self._clock, self._target_fn, self._args, self._phase = clock, target, args, phase
+        self._background = background
         self._done = clock.event()
 
     def start(self) -> None:
         with self._clock._lock:
-            self._clock._register(self, self._phase)
+            self._clock._register(self, self._phase, self._background)
         try:
             super().start()
         except BaseException:

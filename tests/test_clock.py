@@ -15,6 +15,7 @@ from bench.clock import (
     LockstepClock,
     LockstepError,
     RealTimeClock,
+    next_multiple,
     sleep_until,
 )
 
@@ -163,3 +164,84 @@ def test_lockstep_refuses_a_wait_from_outside() -> None:
     clock = LockstepClock()
     with pytest.raises(LockstepError, match="not one of its actors"):
         clock.sleep(1.0)
+
+
+def test_polls_of_one_period_share_their_instants_whenever_they_started() -> None:
+    """Two 20 ms polls begun 3 ms and 11 ms in: on the period's grid they wake together,
+    so five rounds of both cost five instants, not ten."""
+    clock = LockstepClock()
+    seen: dict[str, list[float]] = {"a": [], "b": []}
+
+    def poller(name: str, start_s: float) -> None:
+        clock.sleep(start_s)
+        for _ in range(5):
+            assert sleep_until(clock, next_multiple(clock, 0.02))
+            seen[name].append(round(clock.now(), 9))
+
+    threads = [clock.thread(poller, n, (n, t)) for n, t in (("a", 0.003), ("b", 0.011))]
+    with clock.actor():
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert seen["a"] == seen["b"] == [0.02, 0.04, 0.06, 0.08, 0.1]
+    assert clock.instants == 2 + 5
+
+
+def test_next_multiple_on_a_real_time_clock() -> None:
+    clock = RealTimeClock(speed=0.0)
+    clock.advance(0.013)
+    assert next_multiple(clock, 0.02) == pytest.approx(0.02)
+    clock.advance(0.017)
+    assert next_multiple(clock, 0.02) == pytest.approx(0.04)
+
+
+def test_lockstep_keeps_the_wall_clocks_pace_while_only_background_threads_wait() -> None:
+    """Nobody waits for the clock (a console waiting for its operator): a background
+    ticker's deadlines move time no faster than the wall clock, not flat out."""
+    clock = LockstepClock()
+    stop = clock.event()
+    ticker = clock.thread(_tick_until, "ticker", (stop, 0.01), background=True)
+    wall0 = time.monotonic()
+    ticker.start()
+    _wait_for_instants(clock, 5)  # this thread is no actor: the clock does not wait for it
+    simulated, elapsed = clock.now(), time.monotonic() - wall0
+    stop.set()
+    assert simulated <= elapsed + 1e-9  # never ahead of the wall, at any load
+    assert clock.instants == clock.paced
+
+
+def test_lockstep_a_foreground_wait_moves_time_at_once_past_background_deadlines() -> None:
+    clock = LockstepClock()
+    stop = clock.event()
+    ticker = clock.thread(_tick_until, "ticker", (stop, 0.5), background=True)
+    with clock.actor():
+        ticker.start()
+        clock.sleep(10.0)  # a foreground deadline: nothing is paced
+        stop.set()
+        ticker.join()
+    assert clock.now() == pytest.approx(10.0)
+    assert clock.instants == 20 and clock.paced == 0
+
+
+def test_device_threads_are_background_unless_said() -> None:
+    clock = LockstepClock()
+    stop = clock.event()
+    device = clock.thread(_tick_until, "device", (stop, 0.01), phase=DEVICE)
+    device.start()
+    _wait_for_instants(clock, 2)
+    stop.set()
+    assert clock.instants == clock.paced  # paced: a device alone does not race
+
+
+def _tick_until(stop: object, period_s: float) -> None:
+    while not stop.wait(period_s):  # type: ignore[attr-defined]
+        pass
+
+
+def _wait_for_instants(clock: LockstepClock, n: int) -> None:
+    """Until time has moved ``n`` times (the deadline only turns a hang into a failure)."""
+    deadline = time.monotonic() + 30.0
+    while clock.instants < n:
+        assert time.monotonic() < deadline, clock.describe()
+        time.sleep(0.005)
