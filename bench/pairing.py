@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from bench.clock import HOST, WALL_CLOCK, Clock, ClockThread
+from bench.clock import HOST, WALL_CLOCK, Clock, ClockThread, next_multiple
 from bench.clock_map import ClockFit, ClockMap, fit_clock
 from bench.ports import Sample
 
@@ -113,18 +113,15 @@ class AngleRecorder:
         self.stop()
 
     def _loop(self) -> None:
-        due = self.clock.now()
         while not self._stop.is_set():
             try:
                 self.poll_once()
             except Exception as exc:  # a timed-out read must not end the recording
                 self.errors += 1
                 self.last_error = exc
-            due += self.period_s
-            now = self.clock.now()
-            if due < now:  # late (a slow read): skip the missed slots, keep the phase
-                due += math.ceil((now - due) / self.period_s) * self.period_s
-            self._stop.wait(due - now)
+            # the next slot on the period's grid (a slow read skips the missed ones): in
+            # lock-step the driver's wait polls fall on the same instants
+            self._stop.wait(next_multiple(self.clock, self.period_s) - self.clock.now())
 
     def poll_once(self) -> None:
         """Read the table once and record it (the thread calls this; so may a test)."""

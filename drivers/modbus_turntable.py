@@ -26,7 +26,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from bench.clock import WALL_CLOCK, Clock
+from bench.clock import WALL_CLOCK, Clock, next_multiple, sleep_until
 from bench.ports import Axis, AxisStatus, Direction, TurntableIdentity, TurntableStatus
 from drivers.modbus_link import DEFAULT_TIMING, Endpoint, LinkTiming, ModbusLink
 from drivers.register_map import COMMAND_FIELDS, DEFAULT_MAP_PATH, Field, load_map
@@ -265,7 +265,8 @@ class ModbusTurntable:
                         raise MotionAborted(ax, what, why)
                 if self.clock.now() >= deadline:
                     raise WaitTimeout(what, timeout_s, describe(st))
-                self.clock.sleep(self.poll_s)
+                # on the poll period's grid: in lock-step, at the encoder recorder's instants
+                sleep_until(self.clock, next_multiple(self.clock, self.poll_s))
         except BaseException:
             self._stop_after_failed_wait(what)
             raise

@@ -15,7 +15,7 @@ import logging
 import threading
 from collections.abc import Callable
 
-from bench.clock import HOST, WALL_CLOCK, Clock, ClockThread
+from bench.clock import HOST, WALL_CLOCK, Clock, ClockThread, next_multiple
 from drivers.turntable_errors import LinkLost, TurntableError
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,8 @@ class KeepAlive:
 
     def start(self) -> None:
         self._stop.clear()
-        self._thread = self.clock.thread(self._run, self._name, phase=HOST)
+        # background: a bench nobody waits on must not race through its keep-alives
+        self._thread = self.clock.thread(self._run, self._name, phase=HOST, background=True)
         self._thread.start()
 
     def stop(self, timeout_s: float) -> None:
@@ -60,8 +61,13 @@ class KeepAlive:
             self._generation += 1
             self._active = True
 
+    def _wait_a_period(self) -> bool:
+        """Until the next multiple of the period (sharing the polls' instants in lock-step);
+        True once stopped."""
+        return self._stop.wait(next_multiple(self.clock, self.period_s) - self.clock.now())
+
     def _run(self) -> None:
-        while not self._stop.wait(self.period_s):
+        while not self._wait_a_period():
             try:
                 if self._link_lost():
                     self._probe()

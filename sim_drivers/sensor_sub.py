@@ -175,6 +175,7 @@ class SensorSubSimulator:
         self._seq = first_seq % 2**32
         self._streaming = False
         self._next_us = 0
+        self._last_sampled_us = -1  # simulated time of the last frame sampled
         self._clock0_us = 0  # simulated time of the last reset: the sub's clock counts from it
         self._sampled_since_start = False
         self._pending_flags = 0
@@ -353,7 +354,10 @@ class SensorSubSimulator:
         if self._streaming:
             return
         self._streaming = True
-        self._next_us = device_ticks(self.clock.now(), 1e6) + 1
+        # the first frame is sampled as START is handled (on the lock-step clock it shares
+        # that instant with the host, and so do the frames a period apart after it), but
+        # after the last frame already sampled: a new stream starts later than the old ended
+        self._next_us = max(device_ticks(self.clock.now(), 1e6), self._last_sampled_us + 1)
         self._sampled_since_start = False
         self._pending_flags |= sp.Status.STREAM_START
         self._wake.set()
@@ -407,6 +411,7 @@ class SensorSubSimulator:
         self._pending_flags = 0
         self._seq = (self._seq + n) % 2**32
         self._next_us += n * period
+        self._last_sampled_us = int(t_us[-1])
         self._sampled_since_start = True
         self._n["frames_sampled"] += n
         if self._line is None:

@@ -17,12 +17,11 @@ time (Ctrl-C, socket timeouts): those are marked ``realtime``.
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
-from bench.clock import DEVICE, WALL_CLOCK, Clock, LockstepClock, sleep_until
+from bench.clock import DEVICE, WALL_CLOCK, Clock, LockstepClock, next_multiple, sleep_until
 from bench.ports import Axis
 from drivers.modbus_link import DEFAULT_TIMING, Endpoint, LinkTiming
 from drivers.modbus_turntable import ModbusTurntable
@@ -142,7 +141,7 @@ class SimBench:
         while not pred():
             if clock.now() > deadline:
                 raise AssertionError(f"timed out waiting for {what} (t={clock.now():.3f} s)")
-            sleep_until(clock, (math.floor(clock.now() / POLL_S + 1e-9) + 1) * POLL_S)
+            sleep_until(clock, next_multiple(clock, POLL_S))
 
     def wait_state(self, pred: Callable[[TableState], bool], what: str,
                    timeout_s: float = 10.0) -> TableState:

@@ -102,7 +102,8 @@ class TelemetryPoller:
         self._thread: ClockThread | None = None
 
     def start(self) -> None:
-        self._thread = self.clock.thread(self._loop, "console telemetry", phase=HOST)
+        self._thread = self.clock.thread(self._loop, "console telemetry", phase=HOST,
+                                         background=True)  # an idle console must not race
         self._thread.start()
 
     def stop(self) -> None:
