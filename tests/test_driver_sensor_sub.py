@@ -5,7 +5,11 @@ garbage and corrupted frames cut at random.  The driver runs on a real pty: agai
 simulated sub (whose counters give exact numbers for the fault tests, and whose physics is
 deterministic from its seed, so a twin ``SensorPhysics`` predicts every frame's counts), and
 against a scripted fake device where a test needs a line the simulator will not produce
-(duplicated frames, wrong tokens, silence).  Waits have deadlines; the clock runs at speed 50.
+(duplicated frames, wrong tokens, silence).  Waits have deadlines.  Driver and simulated sub
+share the lock-step clock (the test's thread one of its actors): frames are sampled and
+read at the same simulated instants in every run.  The scripted line keeps the wall clock
+(the fake device is no simulator); the tests whose point is how promptly something happens
+in wall time are marked ``realtime``.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 import pytest
 from pty_device import FakeDevice
 
+from bench.clock import LockstepClock
 from bench.geomag import ReferenceField
 from bench.ports import Sample, SensorIdentity
 from drivers import sensor_frames as sf
@@ -30,13 +35,11 @@ from drivers.sensor_sub import (
     SensorTimeout,
 )
 from sim_drivers import sensor_protocol as sp
-from sim_drivers.clock import SimClock
 from sim_drivers.sensor_physics import SensorPhysics
 from sim_drivers.sensor_sub import SensorSubSimulator
 
 REF = ReferenceField(total_uT=52.84, dip_deg=53.83, declination_deg=-5.44, source="test")
-SPEED = 50.0
-DEADLINE_S = 5.0
+DEADLINE_S = 60.0  # simulated seconds (the scripted line: wall); only a hang reaches it
 
 
 class ConstantRate:
@@ -51,21 +54,24 @@ class ConstantRate:
 
 @pytest.fixture
 def make_sub() -> Iterator[Callable[..., tuple[SensorSubSimulator, SensorSub]]]:
+    """Simulated subs and their drivers on one lock-step clock (``sim.clock``)."""
+    clock = LockstepClock()
     made: list[tuple[SensorSubSimulator, SensorSub]] = []
 
     def make(rate_hz: int = 20, seed: int = 0, driver: dict | None = None,
              **kwargs: object) -> tuple[SensorSubSimulator, SensorSub]:
-        sim = SensorSubSimulator(SimClock(SPEED), ConstantRate(),
+        sim = SensorSubSimulator(clock, ConstantRate(),
                                  SensorPhysics(reference=REF, seed=seed), rate_hz=rate_hz,
                                  seed=seed, **kwargs)
-        sub = SensorSub(sim.start(), **(driver or {}))
+        sub = SensorSub(sim.start(), clock=clock, **(driver or {}))
         made.append((sim, sub))
         return sim, sub
 
-    yield make
-    for sim, sub in made:
-        sub.close()
-        sim.stop()
+    with clock.actor():
+        yield make
+        for sim, sub in made:
+            sub.close()
+            sim.stop()
 
 
 @pytest.fixture
@@ -299,7 +305,7 @@ def test_identify_ping_start_stop_and_rate(make_sub):
 
 def test_samples_carry_exactly_the_values_the_simulated_physics_produced(make_sub):
     sim, sub = make_sub(seed=3)
-    t_before = time.monotonic()
+    t_before = sim.clock.now()
     sub.start_streaming()
     samples = sub.wait_samples(150, DEADLINE_S)
     n = sub.stop_streaming().next_seq
@@ -308,7 +314,7 @@ def test_samples_carry_exactly_the_values_the_simulated_physics_produced(make_su
     truth = twin_counts(samples, n, seed=3, rate_hz=20)
     assert [counts_of(s) for s in samples] == [truth[s.seq] for s in samples]
     host = np.array([s.host_time_s for s in samples])
-    assert np.all(np.diff(host) >= 0) and t_before < host[0] and host[-1] <= time.monotonic()
+    assert np.all(np.diff(host) >= 0) and t_before <= host[0] and host[-1] <= sim.clock.now()
     g = np.array([s.g_ms2 for s in samples])
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 9.81, atol=0.05)
 
@@ -351,7 +357,9 @@ def test_dropped_frames_are_counted_exactly(make_sub):
     assert len(samples) == c.frames_sent and stopped.next_seq == c.frames_sampled
 
 
+@pytest.mark.realtime
 def test_unplugging_raises_link_lost_promptly_for_waiters_and_commands(make_sub):
+    """Promptly in wall time: the reader sees the closed line within its read timeout."""
     sim, sub = make_sub(autostart=True)
     sub.wait_samples(10, DEADLINE_S)
     t0 = time.monotonic()
@@ -377,7 +385,7 @@ def test_reconnect_after_a_replug_resumes_and_counts_the_frames_missed(make_sub)
     with pytest.raises(SensorLinkLost):
         while True:  # what was queued comes out first
             before += sub.get_samples(timeout_s=DEADLINE_S)
-    sim.clock.sleep_until(sim.clock.now() + 1.0)  # the sub samples on with the cable out
+    sim.clock.sleep(1.0)  # the sub samples on with the cable out
     sub.reconnect(sim.replug())  # a new path, as a re-enumerated adapter gets
     after = sub.wait_samples(10, DEADLINE_S)
     n = sub.stop_streaming().next_seq
@@ -426,6 +434,7 @@ def test_a_command_matches_its_reply_by_token_and_ignores_stale_ones(fake):
         assert sub.stats().stale_replies == 2
 
 
+@pytest.mark.realtime
 def test_no_reply_times_out_after_the_documented_retries(fake):
     with SensorSub(fake.path, reply_timeout_s=0.1, retries=2) as sub:
         t0 = time.monotonic()
@@ -437,6 +446,7 @@ def test_no_reply_times_out_after_the_documented_retries(fake):
         assert sub.stats().retries == 2
 
 
+@pytest.mark.realtime
 def test_close_stops_the_reader_promptly_and_wait_does_not_hang(fake):
     sub = SensorSub(fake.path)
     t0 = time.monotonic()

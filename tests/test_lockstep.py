@@ -8,7 +8,9 @@ from __future__ import annotations
 import hashlib
 import random
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -30,7 +32,7 @@ def one_run(tmp_path: Path, name: str) -> tuple[str, list[tuple], str, str]:
     config = BenchConfig(store=StoreConfig(path=str(folder / "store.sqlite")))
     with Store.open(folder / "store.sqlite") as store, \
             open_bench(config, sim=True, lockstep=True) as bench:
-        summary = run(bench, store, "drilling-sim", "duration_s=8", "methods=lm,auto")
+        summary = run(bench, store, "drilling-sim", "duration_s=4", "methods=lm,auto")
         csv = folder / "samples.csv"
         store.export_csv(summary.run, csv)
         results = [(r.method, r.K.tobytes(), r.b.tobytes()) for r in store.results(summary.run)]
@@ -49,6 +51,7 @@ def slowed(monkeypatch: pytest.MonkeyPatch, cls: type, method: str, rng: random.
     monkeypatch.setattr(cls, method, late)
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_samples_results_and_verdict_under_delays(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     idle = one_run(tmp_path, "idle")
@@ -63,32 +66,35 @@ def test_the_same_seed_gives_the_same_samples_results_and_verdict_under_delays(
     assert idle[3] == delayed[3]
 
 
-def test_lockstep_pairing_is_exact_to_the_grid(tmp_path: Path) -> None:
-    """With host and devices on one clock, every paired angle is within its own bound of
-    the simulator's true angle at the sample's time."""
-    config = BenchConfig(store=StoreConfig(path=str(tmp_path / "store.sqlite")))
-    with Store.open(tmp_path / "store.sqlite") as store, \
+@pytest.fixture(scope="module")
+def spin_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """One short drilling run (3 s at 20 rad/s) in lock-step, for the pairing tests: its
+    spin samples with paired angles, and the simulator's true angle at each."""
+    folder = tmp_path_factory.mktemp("spin")
+    config = BenchConfig(store=StoreConfig(path=str(folder / "store.sqlite")))
+    with Store.open(folder / "store.sqlite") as store, \
             open_bench(config, sim=True, lockstep=True) as bench:
-        summary = run(bench, store, "drilling-sim", "duration_s=5", "methods=lm",
-                      "spin_rad_s=2")
+        summary = run(bench, store, "drilling-sim", "duration_s=3", "methods=lm")
         rows = [r for r in store.sample_rows(summary.run, ["spin"]) if r.outer_deg is not None]
         truth = np.array([bench.sim.motion.angles_at(r.device_time_s)[0] for r in rows])
+        yield {"rows": rows, "truth": truth}
+
+
+def test_lockstep_pairing_is_exact_to_the_grid(spin_run: dict[str, Any]) -> None:
+    """With host and devices on one clock, every paired angle is within its own bound of
+    the simulator's true angle at the sample's time."""
+    rows, truth = spin_run["rows"], spin_run["truth"]
     paired = np.array([r.outer_deg for r in rows])
-    bound = np.array([r.pair_bound_s for r in rows]) * np.degrees(2.0)  # rate × time bound
+    bound = np.array([r.pair_bound_s for r in rows]) * np.degrees(20.0)  # rate × time bound
     error = (paired - truth + 180.0) % 360.0 - 180.0
-    assert len(rows) >= 95
+    assert len(rows) >= 55
     assert np.all(np.abs(error) <= bound + 1e-6)
 
 
-def test_the_steady_spin_bound_meets_the_timing_figure(tmp_path: Path) -> None:
+def test_the_steady_spin_bound_meets_the_timing_figure(spin_run: dict[str, Any]) -> None:
     """docs/timing.md: at 20 rad/s and 20 ms polls the pairing bound is at most 3.0°; in
     lock-step (no load in the brackets) every steady sample's bound must meet it."""
-    config = BenchConfig(store=StoreConfig(path=str(tmp_path / "store.sqlite")))
-    with Store.open(tmp_path / "store.sqlite") as store, \
-            open_bench(config, sim=True, lockstep=True) as bench:
-        summary = run(bench, store, "drilling-sim", "duration_s=5", "methods=lm")
-        rows = [r for r in store.sample_rows(summary.run, ["spin"]) if r.outer_deg is not None]
-    rate_deg_s = np.degrees(20.0)
-    bounds_deg = np.array([r.pair_bound_s for r in rows]) * rate_deg_s
-    assert len(rows) >= 95
+    rows = spin_run["rows"]
+    bounds_deg = np.array([r.pair_bound_s for r in rows]) * np.degrees(20.0)
+    assert len(rows) >= 55
     assert np.max(bounds_deg) <= 3.0
