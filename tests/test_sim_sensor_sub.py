@@ -2,14 +2,18 @@
 
 The serial tests read the pty with pyserial and parse frames with code written here from
 ``docs/sensor-sub-protocol.md`` (offsets, scales, a bitwise CRC), not with the simulator's
-own encoder, so they check the documented layout.  They wait on data with deadlines; the
-shared clock runs at speed 50.  The physics tests call ``SensorPhysics`` directly.
+own encoder, so they check the documented layout.  They wait on data with deadlines in
+simulated time: the simulator and the test's reader share the lock-step clock (the reader
+tells it which bytes it has taken), so every run sees the same frames at the same instants.
+Two tests are about wall time and marked ``realtime`` (at speed 50 on a ``SimClock``).
+The physics tests call ``SensorPhysics`` directly.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import struct
+import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -18,6 +22,7 @@ import pytest
 import serial
 
 from bench import survey
+from bench.clock import Clock, LockstepClock
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, ReferenceField, model_field
 from sim_drivers import sensor_protocol as sp
 from sim_drivers.clock import SimClock
@@ -33,8 +38,8 @@ from sim_drivers.sensor_physics import (
 from sim_drivers.sensor_sub import SensorSubSimulator
 
 REF = ReferenceField(total_uT=52.84, dip_deg=53.83, declination_deg=-5.44, source="test")
-SPEED = 50.0
-DEADLINE_S = 5.0
+SPEED = 50.0  # the real-time tests' SimClock
+DEADLINE_S = 60.0  # simulated seconds (wall for the real-time tests); only a hang reaches it
 
 # --- the protocol as documented, written independently of sim_drivers ------------------
 
@@ -69,29 +74,54 @@ def data_fields(payload: bytes) -> dict:
 
 
 class RawReader:
-    """A pyserial port plus a resynchronising parser, as the doc tells a host to write one."""
+    """A pyserial port plus a resynchronising parser, as the doc tells a host to write one.
 
-    def __init__(self, path: str) -> None:
+    A thread reads the port; on the lock-step ``clock`` it tells the line's channels what
+    it sent and took (after parsing it), so simulated time waits for the bytes in flight,
+    and ``until`` waits on that clock."""
+
+    def __init__(self, path: str, clock: Clock) -> None:
         self.ser = serial.Serial(path, 115200, timeout=0.02)
+        self.clock = clock
         self.buf = bytearray()
         self.pending: list[tuple[int, bytes]] = []  # parsed, not yet handed out
         self.crc_failures = 0
         self.bad_headers = 0
+        self.error: BaseException | None = None
+        self._to_host = clock.channel(f"{path}:to-host")
+        self._to_device = clock.channel(f"{path}:to-device")
+        self._to_host.reset()  # what was on the line before the port opened is not owed
+        self._cond = clock.condition()
+        self._closing = threading.Event()
+        self._thread = threading.Thread(target=self._read_loop, daemon=True)
+        self._thread.start()
 
     def send(self, ftype: int, payload: bytes) -> None:
-        self.ser.write(frame(ftype, payload))
+        self.write(frame(ftype, payload))
+
+    def write(self, data: bytes) -> None:
+        self._to_device.sent(len(data))
+        self.ser.write(data)
+
+    def close(self) -> None:
+        self._closing.set()
+        self._thread.join(2.0)
+        self.ser.close()
 
     def until(self, done: Callable[[list[tuple[int, bytes]]], bool],
               timeout: float = DEADLINE_S) -> list[tuple[int, bytes]]:
-        """Frames read one by one until ``done(frames)``; fails at the deadline."""
+        """Frames taken one by one until ``done(frames)``; fails at the deadline."""
         got: list[tuple[int, bytes]] = []
-        deadline = time.monotonic() + timeout
-        while not done(got):
-            while not self.pending:
-                assert time.monotonic() < deadline, f"timed out after {len(got)} frames"
-                self.buf += self.ser.read(4096)
-                self.pending += self._parse()
-            got.append(self.pending.pop(0))
+        deadline = self.clock.now() + timeout
+        with self._cond:
+            while not done(got):
+                while not self.pending:
+                    if self.error is not None:
+                        raise self.error
+                    remaining = deadline - self.clock.now()
+                    assert remaining > 0, f"timed out after {len(got)} frames"
+                    self._cond.wait(remaining)
+                got.append(self.pending.pop(0))
         return got
 
     def data_until(self, n: int) -> list[dict]:
@@ -102,6 +132,24 @@ class RawReader:
         """(frames before it, payload of the first frame of type ``ftype``)."""
         frames = self.until(lambda f: bool(f) and f[-1][0] == ftype)
         return frames[:-1], frames[-1][1]
+
+    def _read_loop(self) -> None:
+        while not self._closing.is_set():
+            try:  # what has arrived, as soon as a byte has (a read of n waits for n)
+                data = self.ser.read(1)
+                data += self.ser.read(self.ser.in_waiting) if data else b""
+            except (serial.SerialException, OSError, TypeError) as exc:
+                with self._cond:
+                    self.error = exc
+                    self._cond.notify_all()
+                return
+            if not data:
+                continue
+            with self._cond:
+                self.buf += data
+                self.pending += self._parse()
+                self._cond.notify_all()
+            self._to_host.received(len(data))  # handled: a lock-step clock may move on
 
     def _parse(self) -> list[tuple[int, bytes]]:
         out, buf = [], self.buf
@@ -140,21 +188,26 @@ class ConstantRate:
 
 @pytest.fixture
 def make_sub() -> Iterator[Callable[..., tuple[SensorSubSimulator, RawReader]]]:
+    """Simulated subs and raw readers on one lock-step clock (``real_time=True``: on a
+    ``SimClock`` at speed 50 instead)."""
+    lockstep = LockstepClock()
     made: list[tuple[SensorSubSimulator, RawReader]] = []
 
     def make(rate_hz: int = 20, seed: int = 0, table: ConstantRate | None = None,
-             **kwargs: object) -> tuple[SensorSubSimulator, RawReader]:
-        sim = SensorSubSimulator(SimClock(SPEED), table or ConstantRate(),
+             real_time: bool = False, **kwargs: object) -> tuple[SensorSubSimulator, RawReader]:
+        clock: Clock = SimClock(SPEED) if real_time else lockstep
+        sim = SensorSubSimulator(clock, table or ConstantRate(),
                                  SensorPhysics(reference=REF, seed=seed), rate_hz=rate_hz,
                                  seed=seed, **kwargs)
-        reader = RawReader(sim.start())
+        reader = RawReader(sim.start(), clock)
         made.append((sim, reader))
         return sim, reader
 
-    yield make
-    for sim, reader in made:
-        reader.ser.close()
-        sim.stop()
+    with lockstep.actor():
+        yield make
+        for sim, reader in made:
+            reader.close()
+            sim.stop()
 
 
 def seq_gaps(seqs: list[int]) -> int:
@@ -224,7 +277,7 @@ def test_streamed_frames_pass_crc_with_consecutive_seq_and_exact_timestamps(make
 
 def test_identify_and_ping_replies_and_no_data_before_start(make_sub):
     sim, rd = make_sub(seed=7)
-    sim.clock.sleep_until(sim.clock.now() + 1.0)  # 20 periods in which nothing may be sent
+    sim.clock.sleep(1.0)  # 20 periods in which nothing may be sent
     rd.send(IDENTIFY, b"\x2a")
     before, payload = rd.reply(IDENTITY)
     assert before == []
@@ -258,7 +311,7 @@ def test_stop_ends_the_stream_and_start_resumes_the_sequence(make_sub):
     seqs = [f["seq"] for f in first] + [data_fields(p)["seq"] for t, p in before if t == DATA]
     next_seq = STATE_FMT.unpack(payload)[3]
     assert STATE_FMT.unpack(payload) == (2, 0, 20, seqs[-1] + 1)
-    sim.clock.sleep_until(sim.clock.now() + 1.0)
+    sim.clock.sleep(1.0)
     rd.send(PING, b"\x03")
     before, _ = rd.reply(PONG)
     assert before == []  # nothing after STOPPED
@@ -266,7 +319,7 @@ def test_stop_ends_the_stream_and_start_resumes_the_sequence(make_sub):
     rd.reply(STARTED)
     resumed = rd.data_until(3)
     assert resumed[0]["seq"] == next_seq and resumed[0]["status"] & STREAM_START
-    assert resumed[0]["t_us"] - first[-1]["t_us"] > 1_000_000
+    assert resumed[0]["t_us"] - first[-1]["t_us"] >= 1_000_000  # the second slept after STOP
 
 
 def test_set_rate_changes_the_timestamp_step_and_rejects_invalid_rates(make_sub):
@@ -303,7 +356,7 @@ def test_unknown_commands_and_bad_lengths_get_error_replies(make_sub):
     assert tuple(payload) == (0x12, SET_RATE, 0x02)  # BAD_LENGTH
     bad = bytearray(frame(PING, b"\x13"))
     bad[-1] ^= 0xFF
-    rd.ser.write(bad)  # bad CRC: ignored, no reply
+    rd.write(bytes(bad))  # bad CRC: ignored, no reply
     rd.send(PING, b"\x14")
     before, payload = rd.reply(PONG)
     assert before == [] and payload[0] == 0x14
@@ -331,7 +384,7 @@ def test_a_false_header_does_not_hold_back_the_next_command(make_sub, false_head
     """The device would otherwise wait for the bytes the false length claims, and the PING
     after it would stay unanswered until the host sent that many more."""
     sim, rd = make_sub()
-    rd.ser.write(false_header + frame(PING, b"\x31"))
+    rd.write(false_header + frame(PING, b"\x31"))
     before, payload = rd.reply(PONG)
     assert before == [] and STATE_FMT.unpack(payload) == (0x31, 0, 20, 0)
     rd.send(PING, b"\x32")  # and the false header is gone for good: no reply for it later
@@ -425,25 +478,26 @@ def test_corrupted_bytes_are_caught_by_the_crc_and_no_good_frame_is_lost(make_su
         == c.frames_corrupted
 
 
+@pytest.mark.realtime
 def test_unplug_makes_the_host_read_fail_and_replug_resumes_the_stream(make_sub):
-    sim, rd = make_sub(autostart=True)
+    """How promptly the host's read fails is wall time: on a SimClock at speed 50."""
+    sim, rd = make_sub(autostart=True, real_time=True)
     before = rd.data_until(20)
     old_path = sim.port
     t0 = time.monotonic()
     sim.unplug()
     with pytest.raises(serial.SerialException):
-        while time.monotonic() - t0 < DEADLINE_S:
-            rd.ser.read(4096)
+        rd.until(lambda frames: False)  # what came before, then the failed read
     assert time.monotonic() - t0 < 1.0
     assert sim.port is None
     sim.clock.sleep_until(sim.clock.now() + 1.0)  # the sub samples on with the cable out
     new_path = sim.replug()
     assert new_path != old_path
-    rd2 = RawReader(new_path)
+    rd2 = RawReader(new_path, sim.clock)
     try:
         after = rd2.data_until(5)
     finally:
-        rd2.ser.close()
+        rd2.close()
     c = sim.counters()
     assert c.frames_unplugged >= 19
     assert after[0]["seq"] - before[-1]["seq"] - 1 >= c.frames_unplugged
@@ -458,15 +512,14 @@ def test_sequence_number_wraps_at_32_bits(make_sub):
     assert seqs[:6] == [2**32 - 3, 2**32 - 2, 2**32 - 1, 0, 1, 2]
 
 
-def test_keeps_up_at_100_hz_and_speed_50_without_losing_a_frame(make_sub):
+def test_streams_at_100_hz_without_losing_a_frame(make_sub):
+    """Every frame, on its 10 ms step, nothing overrun (how fast the simulator can go in
+    wall time is benchmarks/sim_revolution.py's figure)."""
     sim, rd = make_sub(rate_hz=100)
     rd.send(START, b"\x01")
-    t0 = time.monotonic()
-    frames = rd.data_until(2500)  # 5000 frames/s of wall time
-    wall = time.monotonic() - t0
+    frames = rd.data_until(500)
     assert [f["seq"] for f in frames] == list(range(len(frames)))
     assert set(np.diff([f["t_us"] for f in frames])) == {10_000}
-    assert wall < 3.0  # 0.5 s if it keeps up
     assert sim.counters().bytes_overrun == 0
 
 
