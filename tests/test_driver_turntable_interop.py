@@ -30,7 +30,9 @@ from drivers.turntable_errors import LimitError
 
 modbus_tcp = pytest.importorskip("modbus_tk.modbus_tcp")
 cst = pytest.importorskip("modbus_tk.defines")
-pytestmark = pytest.mark.filterwarnings("ignore:isSet:DeprecationWarning")  # modbus-tk's own
+# an independent peer on the wall clock (its own threads and timing): a real-time test
+pytestmark = [pytest.mark.filterwarnings("ignore:isSet:DeprecationWarning"),  # modbus-tk's
+              pytest.mark.realtime]
 
 
 def f32_words(x: float, word_order: str = "big") -> list[int]:

@@ -2,7 +2,10 @@
 
 The turntable is read with a plain pymodbus client and with mbpoll (libmodbus, when it is
 installed); the sensor sub with raw pyserial and a CRC written here from the protocol
-document.  Scenario files are checked for the mistakes a user makes.
+document.  Scenario files are checked for the mistakes a user makes.  The tests that start
+``magbench sim`` are marked ``subprocess`` (and ``realtime`` where signals, an outside peer
+or the wall-clock watchdog are the point); the in-process scenario benches run on the
+lock-step clock.
 """
 
 from __future__ import annotations
@@ -23,7 +26,9 @@ import pytest
 import serial
 from pymodbus.client import ModbusTcpClient
 
+from bench.clock import LockstepClock
 from bench.errors import UserInputError
+from drivers.sensor_sub import SensorSub
 from sim_drivers.bench import SimulatedBench
 from sim_drivers.scenario import load_scenario
 
@@ -76,6 +81,8 @@ def sim() -> Iterator[SimProcess]:
         p.proc.wait()
 
 
+@pytest.mark.realtime
+@pytest.mark.subprocess
 def test_sim_prints_where_its_devices_are_and_stops_cleanly_on_ctrl_c(sim: SimProcess) -> None:
     assert sim.port > 0 and Path(sim.sensor_path).exists()
     code, out, err = sim.interrupt()
@@ -84,6 +91,8 @@ def test_sim_prints_where_its_devices_are_and_stops_cleanly_on_ctrl_c(sim: SimPr
     assert "Traceback" not in err
 
 
+@pytest.mark.realtime
+@pytest.mark.subprocess
 def test_sim_stops_cleanly_on_sigterm(sim: SimProcess) -> None:
     code, out, err = sim.interrupt(signal.SIGTERM)
     assert code == 143
@@ -92,6 +101,7 @@ def test_sim_stops_cleanly_on_sigterm(sim: SimProcess) -> None:
     assert not Path(sim.sensor_path).exists()  # its pty closed
 
 
+@pytest.mark.subprocess
 def test_a_plain_modbus_client_reads_the_map_version(sim: SimProcess) -> None:
     client = ModbusTcpClient(sim.host, port=sim.port, timeout=2, retries=1)
     assert client.connect()
@@ -104,6 +114,8 @@ def test_a_plain_modbus_client_reads_the_map_version(sim: SimProcess) -> None:
 
 
 @pytest.mark.skipif(shutil.which("mbpoll") is None, reason="mbpoll (Debian) not installed")
+@pytest.mark.realtime
+@pytest.mark.subprocess
 def test_mbpoll_reads_register_0_from_magbench_sim(sim: SimProcess) -> None:
     out = subprocess.run(["mbpoll", "-m", "tcp", "-a", "1", "-0", "-r", "0", "-c", "1",
                           "-t", "4", "-1", "-p", str(sim.port), sim.host],
@@ -112,6 +124,7 @@ def test_mbpoll_reads_register_0_from_magbench_sim(sim: SimProcess) -> None:
     assert re.search(r"\[0\]:\s+1\b", out.stdout), out.stdout
 
 
+@pytest.mark.subprocess
 def test_the_sensor_sub_streams_checked_frames_on_its_serial_path(sim: SimProcess) -> None:
     with serial.Serial(sim.sensor_path, 115200, timeout=0.2) as port:
         port.write(frame(0x12, b"\x07"))  # START, token 7
@@ -136,6 +149,7 @@ def test_the_sensor_sub_streams_checked_frames_on_its_serial_path(sim: SimProces
     assert 9.7 < gz < 9.9  # the sub stands vertical at power-up
 
 
+@pytest.mark.subprocess
 def test_an_unknown_scenario_key_is_one_clear_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensor]\nrate_hzz = 20\n")
@@ -172,15 +186,17 @@ def test_a_scenario_sets_magnets_faults_and_errors(tmp_path: Path) -> None:
     sc = load_scenario(path)
     assert sc.speed == 30 and sc.seed == 4 and sc.drop_probability == 0.5
     assert sc.reference.total_uT == 50.0 and sc.reference.dip_deg == 60.0
-    with SimulatedBench(sc, speed=50) as bench:
-        assert bench.clock.speed == 50
+    clock = LockstepClock()
+    with clock.actor(), SimulatedBench(sc, clock=clock) as bench:
         assert len(bench.physics.magnets) == 1
-        with serial.Serial(bench.addresses.sensor_port, timeout=0.2) as port:
-            port.write(frame(0x12, b"\x01"))
-            deadline = time.monotonic() + 10
-            while bench.sensor.counters().frames_sampled < 200 and time.monotonic() < deadline:
-                port.read(4096)
+        sub = SensorSub(bench.addresses.sensor_port, clock=clock)
+        try:
+            sub.start_streaming()
+            sub.wait_samples(100, 60.0)
+        finally:
+            sub.close()
         c = bench.sensor.counters()
+        assert c.frames_sampled >= 200
         assert 0.35 < c.frames_dropped / c.frames_sampled < 0.65
 
 
@@ -189,18 +205,19 @@ def test_a_scenario_schedules_turntable_faults_in_simulated_time(tmp_path: Path)
     path.write_text("[[turntable_faults]]\nt_s = 2.0\nfault = 'estop'\n")
     sc = load_scenario(path)
     assert [(f.t_s, f.fault) for f in sc.turntable_faults] == [(2.0, "estop")]
-    with SimulatedBench(sc, speed=20) as bench:
+    clock = LockstepClock()
+    with clock.actor(), SimulatedBench(sc, clock=clock) as bench:
         client = ModbusTcpClient(bench.addresses.modbus_host, port=bench.addresses.modbus_port,
                                  timeout=2, retries=1)
         assert client.connect()
         try:
-            deadline = time.monotonic() + 5
-            status = 0
-            while not status & 0b1000 and time.monotonic() < deadline:  # ESTOP_OPEN (bit 3)
+            seen = []  # (simulated time, ESTOP_OPEN: bit 3) every 10 ms
+            while not (seen and seen[-1][1]) and clock.now() < 5.0:
                 status = client.read_holding_registers(1, count=1, device_id=1).registers[0]
-                time.sleep(0.01)
-            assert status & 0b1000
-            assert bench.clock.now() >= 2.0
+                seen.append((clock.now(), bool(status & 0b1000)))
+                clock.sleep(0.01)
+            assert seen[-1][1] and seen[-1][0] == pytest.approx(2.0)  # at 2 s, not before
+            assert not any(pressed for _, pressed in seen[:-1])
         finally:
             client.close()
 
@@ -215,6 +232,8 @@ def test_a_turntable_fault_needs_a_known_name_and_an_axis(tmp_path: Path) -> Non
         load_scenario(path)
 
 
+@pytest.mark.realtime
+@pytest.mark.subprocess
 def test_an_accelerated_standalone_sim_serves_a_configured_drilling_run(tmp_path: Path) -> None:
     """`magbench sim --speed 10` in one process, `magbench run --config` in another: the
     simulator's command watchdog measures the host's keep-alives in wall time, so a host
