@@ -82,7 +82,9 @@ CPU_BUDGET_S = 2.0
 _START = pytest.StashKey[tuple[float, dict[int, tuple[str, float]]]]()
 _USED = pytest.StashKey[float]()
 _CALL_PASSED = pytest.StashKey[bool]()
+_PROTOCOL_START = pytest.StashKey[float]()
 _CPU_TIMES: list[tuple[float, str]] = []
+_FILE_CPU: dict[str, float] = {}
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -160,6 +162,14 @@ def _over_budget(item: pytest.Item, used: float, budget: float) -> str:
 
 
 @pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
+    """Notes where the whole protocol of the test begins (its module fixtures included),
+    for the per-file figure of ``--cpu-report``."""
+    item.stash[_PROTOCOL_START] = _cpu_s()
+    yield
+
+
+@pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
     """Fails an unmarked test whose setup and call went over the budget (its call report),
     or whose teardown took it over (an error at teardown); records every test's figure."""
@@ -174,6 +184,9 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
         if used is None:
             return
         report.user_properties.append(("cpu_s", used))
+        if _PROTOCOL_START in item.stash:
+            report.user_properties.append(("protocol_cpu_s",
+                                           _cpu_s() - item.stash[_PROTOCOL_START]))
     budget = item.config.getoption("cpu_budget")
     checked = call.when == "call" or item.stash.get(_CALL_PASSED, False)
     if call.when == "call":
@@ -190,6 +203,9 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     for key, value in report.user_properties:
         if key == "cpu_s":
             _CPU_TIMES.append((value, report.nodeid))
+        elif key == "protocol_cpu_s":
+            path = report.nodeid.split("::")[0]
+            _FILE_CPU[path] = _FILE_CPU.get(path, 0.0) + value
 
 
 def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
@@ -200,6 +216,10 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         terminalreporter.write_sep("=", f"{n} highest CPU times (CPU-s, function-scoped part)")
         for used, nodeid in sorted(_CPU_TIMES, reverse=True)[:n]:
             terminalreporter.write_line(f"{used:8.2f}  {nodeid}")
+        terminalreporter.write_sep("=", f"{n} highest CPU times by file (CPU-s, its module "
+                                        "fixtures included)")
+        for path, used in sorted(_FILE_CPU.items(), key=lambda kv: -kv[1])[:n]:
+            terminalreporter.write_line(f"{used:8.2f}  {path}")
     seed = getattr(config.option, "randomly_seed", None)
     if seed is not None and config.pluginmanager.hasplugin("randomly"):
         terminalreporter.write_line(f"pytest-randomly: repeat this order with "
