@@ -4,7 +4,18 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench nightly clean
+# The test tiers (README, *Testing*; markers registered in pyproject.toml): a test marked
+# realtime, subprocess or cluster runs serially after the rest, because wall time, a real
+# process or a Dask cluster is its point and two of them at once would race for the cores;
+# everything else runs on JOBS workers, a file to a worker (--dist loadfile: a file's
+# module-scoped fixtures, e.g. one lock-step run read by many tests, are built once).
+# An unmarked test is the fast tier: tests/conftest.py fails one over 2 CPU-s.
+PYTEST   := $(BIN)/python -m pytest
+JOBS     ?= 2
+PARALLEL := -n $(JOBS) --dist loadfile
+SERIAL   := realtime or subprocess or cluster
+
+.PHONY: install demo test check lint snapshots bench nightly clean
 
 install: $(STAMP)
 
@@ -17,10 +28,24 @@ $(STAMP): pyproject.toml
 demo: install
 	$(BIN)/magbench demo
 
-test: install
+lint: install
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest
+
+# Everything (what CI and the README run): the parallel part, then the serial part, which
+# runs even if the first failed (one run shows every failure); fails if either did.
+test: lint
+	$(PYTEST) $(PARALLEL) -m "not ($(SERIAL))"; status=$$?; \
+	$(PYTEST) -p no:xdist -m "$(SERIAL)" && exit $$status
+
+# The fast tier for contributors: every unmarked test, in parallel (about a minute).
+check: lint
+	$(PYTEST) $(PARALLEL) -m "not ($(SERIAL) or slow)"
+
+# Rewrite the console's SVG snapshots (tests/__snapshots__/) after a deliberate change to
+# the screens; look at them before committing.  Serial, so one process writes them.
+snapshots: install
+	$(PYTEST) -p no:xdist tests/test_console_snapshots.py --snapshot-update
 
 bench: install
 	$(BIN)/python -m pip install --quiet -e '.[test,benchmark]'
