@@ -2,6 +2,10 @@
 Modbus TCP and a real pty, checked against the simulator's truth and read back from the
 store.  Faults are injected at a point of the run's own record stream, so every count here
 is exact on any machine.
+
+The runs are shortened by their parameters where the claim does not need the default plan
+(revolutions at 30°/s, a 15 s drilling spin); the default multi-position plan itself is run
+once, end to end.  Each lock-step run costs seconds of CPU: those tests are marked ``slow``.
 """
 
 from __future__ import annotations
@@ -15,14 +19,24 @@ from bench.app.operators import AutoOperator
 from bench.app.session import sim_operator, table_at_rest
 from bench.calibration.params import apply
 from bench.errors import DeviceUnavailable
+from procedures.common import OUTER_ACCEL, move_time
+
+FAST = "rate_deg_s=30"  # a 12.5 s revolution instead of the paper's 60 s
 
 
+def revolution_samples(rate_deg_s: float = 30.0, rate_hz: float = 20.0) -> float:
+    """Samples in one revolution at ``rate_deg_s`` (its ramps included)."""
+    return rate_hz * move_time(360.0, rate_deg_s, OUTER_ACCEL)
+
+
+@pytest.mark.slow
 def test_azimuth_sweep_flags_single_axis_data_and_tracks_the_encoder(bench, store):
     summary = run(bench, store, "azimuth-sweep", "magnet_positions=2", "methods=lm,auto",
-                  "iterations=20")
+                  "iterations=20", FAST)
     assert summary.status == "finished", summary.outcome
     revolutions = store.sample_rows(summary.run, ["rev 1", "rev 2"])
-    assert 2350 <= len(revolutions) <= 2600  # two 60 s revolutions at 20 Hz
+    # two revolutions at 20 Hz
+    assert 0.98 * 2 * revolution_samples() <= len(revolutions) <= 1.08 * 2 * revolution_samples()
     assert store.get_run(summary.run.uid).sample_count >= len(revolutions)
     assert {r.method for r in store.results(summary.run)} == {"lm", "auto"}
     auto = summary.results["auto"]
@@ -33,6 +47,7 @@ def test_azimuth_sweep_flags_single_axis_data_and_tracks_the_encoder(bench, stor
     assert table_at_rest(bench)
 
 
+@pytest.mark.slow
 def test_multi_position_then_verification_reach_the_noise_floor(bench, store):
     calib = run(bench, store, "multi-position")
     assert calib.status == "finished", calib.outcome
@@ -64,31 +79,33 @@ def test_multi_position_then_verification_reach_the_noise_floor(bench, store):
     assert rms(ours) <= 1.1 * rms(floor) + 0.01, (rms(ours), rms(floor))
 
 
+@pytest.mark.slow
 def test_operator_abort_stops_the_table_and_keeps_the_data(bench, store):
     operator = AutoOperator(sim_operator(bench.sim).handlers, abort_on=("move_magnet", 2))
-    summary = run(bench, store, "azimuth-sweep", "magnet_positions=3", "methods=lm",
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=3", "methods=lm", FAST,
                   operator=operator)
     assert summary.status == "aborted" and "operator abort" in summary.outcome
     stored = store.get_run(summary.run.uid)
     assert stored.status == "aborted"
-    assert len(store.sample_rows(summary.run, ["rev 1"])) > 1100
+    assert len(store.sample_rows(summary.run, ["rev 1"])) > 0.91 * revolution_samples()
     assert table_at_rest(bench)
 
 
 def test_an_estop_mid_sweep_stops_the_table_and_marks_the_run_aborted(bench, store):
-    estop = when_recorded("rev 1", 200, lambda: bench.sim.inject("estop"))
-    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
+    estop = when_recorded("rev 1", 100, lambda: bench.sim.inject("estop"))
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm", FAST,
                   subscribers=[estop])
     assert summary.status == "aborted" and "e-stop" in summary.outcome
     assert table_at_rest(bench, timeout_s=2.0)
     rows = store.sample_rows(summary.run, ["rev 1"])
-    assert 200 <= len(rows) < 1200
+    assert 100 <= len(rows) < revolution_samples()
     assert store.get_run(summary.run.uid).status == "aborted"
 
 
+@pytest.mark.slow
 def test_a_link_lost_mid_run_fails_cleanly_and_the_table_stops(bench, store):
-    drop = when_recorded("rev 1", 200, lambda: bench.sim.inject("link_drop"))
-    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
+    drop = when_recorded("rev 1", 100, lambda: bench.sim.inject("link_drop"))
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm", FAST,
                   subscribers=[drop])
     assert summary.status == "failed"
     assert "lost link" in summary.outcome or "Link" in summary.outcome
@@ -98,21 +115,24 @@ def test_a_link_lost_mid_run_fails_cleanly_and_the_table_stops(bench, store):
     bench.sim.clear("link_drop")
 
 
+@pytest.mark.slow
 def test_a_sensor_unplugged_mid_run_fails_with_a_clear_message(bench, store):
-    unplug = when_recorded("rev 1", 200, bench.sim.sensor.unplug)
-    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
+    unplug = when_recorded("rev 1", 100, bench.sim.sensor.unplug)
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm", FAST,
                   subscribers=[unplug])
     assert summary.status == "failed"
     assert "lost link" in summary.outcome and "sensor" in summary.outcome.lower()
     assert table_at_rest(bench)
-    assert len(store.sample_rows(summary.run, ["rev 1"])) >= 200
+    assert len(store.sample_rows(summary.run, ["rev 1"])) >= 100
 
 
+@pytest.mark.slow
 def test_drilling_sim_spins_at_20_rad_s_and_compares_the_methods(bench, store):
-    summary = run(bench, store, "drilling-sim", "methods=lm,auto,iso", "iterations=30")
+    summary = run(bench, store, "drilling-sim", "methods=lm,auto,iso", "iterations=30",
+                  "duration_s=15")
     assert summary.status == "finished", summary.outcome
     spin = store.sample_rows(summary.run, ["spin"])
-    assert len(spin) >= 1200  # 60 s at 20 Hz
+    assert len(spin) >= 300  # 15 s at 20 Hz
     rates = np.diff(np.unwrap(np.radians([r.outer_deg for r in spin[:200]
                                           if r.outer_deg is not None])))
     assert rates.size > 100
@@ -128,11 +148,12 @@ def test_drilling_sim_spins_at_20_rad_s_and_compares_the_methods(bench, store):
     assert table_at_rest(bench)
 
 
+@pytest.mark.slow
 def test_a_fault_pauses_the_step_and_a_retry_finishes_the_run(bench, store):
     handlers = dict(sim_operator(bench.sim).handlers)
     handlers["fault"] = lambda data: (bench.sim.clear("stall", "outer"), "retry")[1]
     stall = when_recorded("rev 1", 100, lambda: bench.sim.inject("stall", "outer"))
-    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
+    summary = run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm", FAST,
                   operator=AutoOperator(handlers), subscribers=[stall])
     assert summary.status == "finished", summary.outcome
     faults = store.events(summary.run, kind="fault")
@@ -140,8 +161,9 @@ def test_a_fault_pauses_the_step_and_a_retry_finishes_the_run(bench, store):
     steps = [e for e in store.events(summary.run, kind="step") if "revolution" in e.message]
     assert [e.data["attempt"] for e in steps] == [1, 2]
     # the retried revolution is complete and kept apart from the partial one
-    assert len(store.sample_rows(summary.run, ["rev 1 (attempt 2)"])) >= 1190
-    assert 100 <= len(store.sample_rows(summary.run, ["rev 1"])) < 1190
+    full = 0.99 * revolution_samples()
+    assert len(store.sample_rows(summary.run, ["rev 1 (attempt 2)"])) >= full
+    assert 100 <= len(store.sample_rows(summary.run, ["rev 1"])) < full
 
 
 def test_a_sensor_gone_before_the_run_starts_is_a_clear_error_and_no_run(bench, store):
@@ -151,6 +173,7 @@ def test_a_sensor_gone_before_the_run_starts_is_a_clear_error_and_no_run(bench, 
     assert store.list_runs() == []
 
 
+@pytest.mark.slow
 def test_verification_as_found_applies_no_calibration(bench, store):
     """`calibration=none`: the sub measured raw (a certificate's "as found"): no
     multi-position run needed, and the default sub's errors fail the checks."""
