@@ -1,8 +1,12 @@
-"""`magbench run / runs / show / export / config check` as a technician types them."""
+"""`magbench run / runs / show / export / config check` as a technician types them.
+
+In-process (``main([...])`` in the test's folder), except where a real process is the point:
+kill -9 and Ctrl-C / SIGTERM mid-run (marked ``subprocess``)."""
 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import re
 import signal
@@ -14,15 +18,22 @@ from pathlib import Path
 
 import pytest
 
+from bench.app.cli import main
 from bench.samples import load_csv
 from bench.store import Store
 
+REPO = Path(__file__).resolve().parents[1]  # not the working directory: pytest runs anywhere
 MAGBENCH = [sys.executable, "-m", "bench.app.cli"]
 
 
-def magbench(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([*MAGBENCH, *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
+def magbench(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """The CLI in-process, in ``cwd``: its exit code, stdout and stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.chdir(cwd), contextlib.redirect_stdout(out), \
+            contextlib.redirect_stderr(err):
+        code = main(list(args))
+    return subprocess.CompletedProcess(["magbench", *args], code, out.getvalue(),
+                                       err.getvalue())
 
 
 def one_error_line(out: subprocess.CompletedProcess) -> str:
@@ -67,7 +78,7 @@ def start_sweep(tmp_path: Path, *timing: str) -> subprocess.Popen:
     return subprocess.Popen([*MAGBENCH, "run", "azimuth-sweep", "--sim",
                              *(timing or ("--speed", "5")), "--set", "methods=lm"],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=dict(os.environ, PYTHONPATH=str(Path.cwd())))
+                            text=True, env=dict(os.environ, PYTHONPATH=str(REPO)))
 
 
 def wait_until_recording(db: Path, n: int, timeout_s: float = 60.0) -> int:
@@ -84,6 +95,8 @@ def wait_until_recording(db: Path, n: int, timeout_s: float = 60.0) -> int:
     return stored
 
 
+@pytest.mark.realtime
+@pytest.mark.subprocess
 def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Path) -> None:
     proc = start_sweep(tmp_path)
     db = tmp_path / "magbench-data" / "magbench.sqlite"
@@ -118,6 +131,7 @@ def test_kill_9_mid_run_leaves_an_interrupted_run_with_its_samples(tmp_path: Pat
         show.stdout
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("signum, code, words", [
     (signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")])
 def test_ctrl_c_or_sigterm_mid_run_stops_and_records_an_aborted_run(
@@ -157,9 +171,11 @@ def test_no_turntable_at_the_configured_address_is_one_clear_line(tmp_path: Path
         "running" not in magbench("runs", cwd=tmp_path).stdout
 
 
+@pytest.mark.slow  # a lock-step calibration and verification: about 5 CPU-s
 def test_exit_codes_follow_the_status_and_the_verdict(tmp_path: Path) -> None:
     """0 for a finished run, 1 for a finished verification whose checks fail (stored as
-    `finished FAIL`), 2 for bad input: the README's table, through the real CLI."""
+    `finished FAIL`), 2 for bad input: the README's table, through ``main`` (which the
+    console script exits with: tests/test_cli.py)."""
     lockstep = ("--sim", "--lockstep")
     fast_plan = ("--set", "tilts_deg=0,90", "--set", "reclamp_rolls_deg=90",
                  "--set", "reclamp_tilts_deg=45", "--set", "rate_deg_s=120")

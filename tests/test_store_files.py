@@ -40,10 +40,10 @@ REPO = Path(__file__).resolve().parents[1]
 MAGBENCH = [sys.executable, "-m", "bench.app.cli"]
 
 
-def magbench(*args: str, cwd: Path, as_user: tuple[str, ...] = (),
-             prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+def magbench(*args: str, cwd: Path, as_user: tuple[str, ...] = ()
+             ) -> subprocess.CompletedProcess:
     """``as_user``: a command prefix that runs magbench as another user."""
-    return subprocess.run([*as_user, *(prefix or MAGBENCH), *args], cwd=cwd,
+    return subprocess.run([*as_user, *MAGBENCH, *args], cwd=cwd,
                           capture_output=True, text=True, timeout=300,
                           env=dict(os.environ, PYTHONPATH=str(REPO)))
 
@@ -158,6 +158,7 @@ def test_the_free_space_check_names_the_space_the_margin_and_the_folder(store: S
     assert FREE_SPACE_MARGIN_BYTES == 200 * 2**20
 
 
+@pytest.mark.slow
 def test_a_run_is_refused_before_anything_is_recorded_when_space_is_short(
         bench, store: Store, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(Store, "free_bytes", lambda self: 50 * 2**20)
@@ -172,6 +173,7 @@ def test_a_run_is_refused_before_anything_is_recorded_when_space_is_short(
 
 
 # --- the disk fills during a run --------------------------------------------------------------
+@pytest.mark.slow
 def test_a_disk_full_mid_run_fails_the_run_keeps_its_samples_and_stops_the_table(
         bench, store: Store) -> None:
     committed: list[int] = []
@@ -183,7 +185,7 @@ def test_a_disk_full_mid_run_fails_the_run_keeps_its_samples_and_stops_the_table
         cap(store)  # ... and then the disk is full
 
     with pytest.raises(StoreWriteError) as info:
-        run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
+        run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm", "rate_deg_s=30",
             subscribers=[when_recorded("rev 1", 200, disk_full)])
     message = str(info.value)
     assert "\n" not in message
@@ -218,27 +220,30 @@ def test_a_disk_full_from_the_first_record_still_ends_the_run_failed(store: Stor
         and "recorded failed" in str(error)
 
 
-def test_a_disk_full_run_through_the_cli_is_one_line_and_exit_1(tmp_path: Path) -> None:
-    """As the technician sees it: the store capped a few pages above its size at open."""
-    wrapper = ("import sys\n"
-               "from bench.store import Store\n"
-               "from bench.app import cli\n"
-               "_open = Store.open.__func__\n"
-               "def capped(cls, *a, **k):\n"
-               "    s = _open(cls, *a, **k)\n"
-               "    n = s._conn.execute('PRAGMA page_count').fetchone()[0]\n"
-               "    s._conn.execute(f'PRAGMA max_page_count = {n + 8}')\n"
-               "    return s\n"
-               "Store.open = classmethod(capped)\n"
-               "sys.exit(cli.main(sys.argv[1:]))\n")
-    out = magbench("run", "azimuth-sweep", "--sim", "--lockstep", "--set", "methods=lm",
-                   "--set", "magnet_positions=1", cwd=tmp_path,
-                   prefix=(sys.executable, "-c", wrapper))
-    assert out.returncode == 1, out.stdout + out.stderr
-    line = one_error_line(out.stderr)
+@pytest.mark.slow
+def test_a_disk_full_run_through_the_cli_is_one_line_and_exit_1(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    """As the technician sees it (the CLI in-process): the store capped a few pages above
+    its size at open."""
+    _open = Store.open.__func__
+
+    def capped(cls, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        s = _open(cls, *a, **k)
+        n = s._conn.execute("PRAGMA page_count").fetchone()[0]
+        s._conn.execute(f"PRAGMA max_page_count = {n + 8}")
+        return s
+
+    monkeypatch.chdir(tmp_path)
+    with monkeypatch.context() as m:
+        m.setattr(Store, "open", classmethod(capped))
+        code = cli.main(["run", "azimuth-sweep", "--sim", "--lockstep", "--set", "methods=lm",
+                         "--set", "magnet_positions=1", "--set", "rate_deg_s=30"])
+    out, err = capsys.readouterr()
+    assert code == 1, out + err
+    line = one_error_line(err)
     assert "store full: database or disk is full" in line and "recorded failed" in line
-    listing = magbench("runs", cwd=tmp_path)
-    assert listing.returncode == 0 and " failed " in listing.stdout
+    assert cli.main(["runs"]) == 0
+    assert " failed " in capsys.readouterr().out
     with Store.open(tmp_path / "magbench-data" / "magbench.sqlite") as store:
         stored = store.list_runs(1)[0]
         assert stored.status == "failed" and stored.outcome.startswith("store full:")
@@ -388,6 +393,7 @@ def world_readable_folder() -> Iterator[Path]:
         shutil.rmtree(folder)
 
 
+@pytest.mark.subprocess
 def test_runs_show_export_read_a_store_in_a_read_only_folder(
         left_running: Path, world_readable_folder: Path) -> None:
     """The real thing: a store copied into a folder 0o555, read by a user who cannot write
