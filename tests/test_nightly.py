@@ -73,7 +73,9 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def night(scenarios: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     """Two seeds of both scenarios on the local pool (4 cases, 2 workers), the folders given
-    relative to the current one (the cases' processes run elsewhere)."""
+    relative to the current one (the cases' processes run elsewhere).  The pool runs each
+    case in a process of its own, so every test that reads the night is marked
+    ``subprocess``: the night then runs once, in the serial part of ``make test``."""
     out = tmp_path_factory.mktemp("night") / "out"
     with contextlib.chdir(out.parent):
         code = main(["nightly", "--scenarios", os.path.relpath(scenarios), "--seeds", "2",
@@ -86,6 +88,7 @@ def _cases(out: Path) -> dict[str, dict]:
     return {c["case_id"]: c for c in doc["cases"]}
 
 
+@pytest.mark.subprocess
 def test_the_degraded_case_fails_and_the_night_exits_1(night) -> None:
     out, code = night
     assert code == 1
@@ -100,6 +103,7 @@ def test_the_degraded_case_fails_and_the_night_exits_1(night) -> None:
     assert not (out / "cases" / CLEAN).exists()  # a passing case's store is not kept
 
 
+@pytest.mark.subprocess
 def test_junit_names_the_cases_and_a_failure_carries_value_and_limit(night) -> None:
     out, _ = night
     suite = ET.parse(out / "junit.xml").getroot()
@@ -117,6 +121,7 @@ def test_junit_names_the_cases_and_a_failure_carries_value_and_limit(night) -> N
     assert int(suite.get("failures")) == len(failures) == 4
 
 
+@pytest.mark.subprocess
 def test_json_and_report_carry_every_figure(night) -> None:
     out, _ = night
     doc = json.loads((out / "nightly.json").read_text(encoding="utf-8"))
@@ -130,6 +135,8 @@ def test_json_and_report_carry_every_figure(night) -> None:
     assert CLEAN in html and "data:image/png;base64," in html
 
 
+@pytest.mark.cluster
+@pytest.mark.subprocess
 def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios, tmp_path
                                                             ) -> None:
     """The same 4 cases (one with PSO) through ``--scheduler`` on a LocalCluster of 2
@@ -154,6 +161,7 @@ def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios, tm
     assert "pso.azimuth_deg" in cluster_docs[CLEAN]["figures"]
 
 
+@pytest.mark.subprocess
 def test_resume_runs_only_the_cases_a_killed_night_did_not_finish(night, scenarios,
                                                                   tmp_path, capsys) -> None:
     out, _ = night
@@ -201,6 +209,7 @@ def _rejudge(night, tmp_path: Path, scenarios: Path) -> Path:
 
 @pytest.mark.parametrize(("shape", "code"), [("jump", 5), ("scatter", 0), ("mad0", 0),
                                              ("short", 0)])
+@pytest.mark.subprocess
 def test_history_jump_flags_scatter_and_mad0_do_not(night, scenarios, tmp_path, shape,
                                                     code) -> None:
     tonight = _cases(night[0])[CLEAN]["figures"]["auto.azimuth_deg"]["value"]
@@ -245,6 +254,7 @@ def test_the_default_set_has_the_scenarios_the_issue_asks_for() -> None:
                for s in names.values())
 
 
+@pytest.mark.subprocess
 def test_a_case_past_its_timeout_is_an_infrastructure_error(scenarios, tmp_path) -> None:
     out = tmp_path / "out"
     assert main(["nightly", "--scenarios", str(scenarios), "--only", "noisy", "--seeds", "1",
@@ -254,6 +264,7 @@ def test_a_case_past_its_timeout_is_an_infrastructure_error(scenarios, tmp_path)
     assert "longer than" in case["error"]
 
 
+@pytest.mark.subprocess
 def test_a_hung_worker_is_killed_at_the_hard_timeout(scenarios, tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(ex, "HARD_GRACE_S", 0.0)
     spec = CaseSpec(str(scenarios / "short.toml"), 1, str(tmp_path), timeout_s=0.2)
