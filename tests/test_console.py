@@ -109,6 +109,7 @@ def stored_run(tmp_path: Path) -> Any:
         return store.list_runs(1)[0]
 
 
+@pytest.mark.slow
 def test_a_sweep_launched_from_the_form_answers_its_prompts_and_the_bar_advances(
         tmp_path: Path) -> None:
     async def run() -> None:
@@ -137,6 +138,7 @@ def test_a_sweep_launched_from_the_form_answers_its_prompts_and_the_bar_advances
     scenario(run)
 
 
+@pytest.mark.slow
 def test_the_form_refuses_a_bad_value_and_a_missing_operator_before_anything_moves(
         tmp_path: Path) -> None:
     async def run() -> None:
@@ -227,6 +229,7 @@ async def stop_all_mid_revolution(tmp_path: Path, pilot: Any, app: MagbenchConso
     return at_rest - sent
 
 
+@pytest.mark.slow
 def test_stop_all_from_a_text_field_stops_the_table_and_aborts_the_run(tmp_path: Path
                                                                         ) -> None:
     async def run() -> None:
@@ -245,6 +248,7 @@ def test_stop_all_from_a_text_field_stops_the_table_and_aborts_the_run(tmp_path:
     scenario(run)
 
 
+@pytest.mark.slow
 def test_stop_all_with_a_dialog_open_stops_the_table_and_aborts_the_run(tmp_path: Path
                                                                          ) -> None:
     async def run() -> None:
@@ -264,6 +268,7 @@ def test_stop_all_with_a_dialog_open_stops_the_table_and_aborts_the_run(tmp_path
     scenario(run)
 
 
+@pytest.mark.slow
 def test_stop_all_while_a_question_is_open_closes_it_and_aborts(tmp_path: Path) -> None:
     async def run() -> None:
         app = make_app(tmp_path)
@@ -281,6 +286,7 @@ def test_stop_all_while_a_question_is_open_closes_it_and_aborts(tmp_path: Path) 
     scenario(run)
 
 
+@pytest.mark.slow
 def test_a_pulled_sensor_cable_shows_link_lost_within_a_second(tmp_path: Path) -> None:
     async def run() -> None:
         hold = HoldAt()

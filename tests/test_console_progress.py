@@ -44,8 +44,9 @@ class Watch:
 
 
 @pytest.mark.parametrize(("name", "overrides"), [
-    ("azimuth-sweep", ("magnet_positions=2", "rate_deg_s=60", "methods=lm")),
-    ("drilling-sim", ("duration_s=3", "methods=lm")),
+    pytest.param("azimuth-sweep", ("magnet_positions=2", "rate_deg_s=60", "methods=lm"),
+                 marks=pytest.mark.slow),
+    pytest.param("drilling-sim", ("duration_s=3", "methods=lm"), marks=pytest.mark.slow),
     ("noise-check", ("samples=40",)),
 ])
 def test_the_plan_names_the_runs_steps_and_predicts_their_time(bench, store, name: str,
@@ -111,6 +112,7 @@ def test_solving_time_left_from_iterations_done_and_the_methods_done() -> None:
     assert model.state.step == "solving with so" and model.state.fraction > 1 / 3
 
 
+@pytest.mark.slow
 def test_solver_progress_goes_out_per_method_and_a_stop_ends_the_solve(bench, store) -> None:
     """The sweep's pso sends its iterations as progress records; a stop (STOP ALL) set
     halfway through ends the run there, aborted, instead of after the last method."""

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from bench.chain import verify_run
 from bench.keys import KeyStore
 from bench.store import Store
@@ -20,6 +22,7 @@ from tests.test_console import (
 )
 
 
+@pytest.mark.slow
 def test_a_console_run_is_sealed_by_the_bench_key(tmp_path: Path) -> None:
     keys = KeyStore(tmp_path / "keys")
     keys.init_lab("ca-secret", "Lab", "bench-9", "bench-secret")
