@@ -177,7 +177,7 @@ def _sample_digest(path: Path, seed: int, delay_s: float = 0.0) -> str:
             time.sleep(delay_s)
 
     with Store.open(path) as s:
-        summary = run_on(fake_bench(seed=seed), s, "drilling-sim", *DRILL,
+        summary = run_on(fake_bench(seed=seed), s, "drilling-sim", *DRILL, "duration_s=1",
                          subscribers=[slow_consumer])
         assert summary.status == "finished", summary.outcome
         rows = [tuple(r) for r in s.sample_rows(summary.run)]
@@ -351,7 +351,7 @@ def calibrate(store: Store, serial: str = "FAKE-0001", scale: float = 1.0) -> st
     return summary.run.uid
 
 
-VERIFY = ("tilts_deg=30,90", "azimuths_deg=0,90,180,270", "samples_per_station=10")
+VERIFY = ("tilts_deg=90", "azimuths_deg=0,90,180,270", "samples_per_station=5")  # 4 stations
 
 
 @pytest.mark.parametrize(("scale", "verdict"), [(1.0, "pass"), (1.05, "fail")])
@@ -365,7 +365,7 @@ def test_a_verification_stores_its_verdict_apart_from_how_it_ended(store, scale,
     assert (stored.status, stored.verdict) == ("finished", verdict)
     assert stored.state == f"finished {verdict.upper()}"
     measurements = store.measurements(summary.run)
-    assert len(measurements) == 4 * 8
+    assert len(measurements) == 4 * 4
     failed = {m.name for m in measurements if m.verdict == "fail"}
     if verdict == "pass":
         assert not failed

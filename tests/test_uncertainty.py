@@ -284,6 +284,7 @@ def test_the_fit_covariance_is_symmetric_positive_and_not_the_iid_formula(lab):
 
 
 @pytest.mark.parametrize("reference_u", [None, SURVEY], ids=["wmm", "survey"])
+@pytest.mark.slow  # 2000 draws: fewer would not resolve 15 %
 def test_the_monte_carlo_agrees_with_the_propagated_u_within_15_percent(lab, reference_u):
     """2000 draws, each an LM refit of the 400 samples: ~4 s here."""
     budget = lab.budget(reference_u)
