@@ -254,6 +254,7 @@ while True:
 """
 
 
+@pytest.mark.subprocess
 def test_kill_9_mid_run_is_unsealed_interrupted_with_its_chain_verified(path: Path) -> None:
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], cwd=REPO,
                              stdout=subprocess.PIPE, text=True,

@@ -385,6 +385,7 @@ def test_unknown_method_is_an_argparse_error(full, tmp_path, capsys):
     assert not out_json.exists()
 
 
+@pytest.mark.subprocess
 def test_console_script_exit_code_and_stderr(full, tmp_path):
     """One real process: the installed entry point runs, and exit code 2 reaches the shell."""
     data, path = full

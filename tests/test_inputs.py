@@ -192,6 +192,7 @@ def test_a_bad_csv_cell_is_one_line_and_no_output(
     assert not (tmp_path / "out.json").exists() and not (tmp_path / "out.json.part").exists()
 
 
+@pytest.mark.subprocess  # the pipe is a real process's stdout
 def test_a_reader_that_goes_away_ends_the_command_quietly() -> None:
     """`magbench procedures | head -1`: the pipe closes before magbench writes."""
     import subprocess

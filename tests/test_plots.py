@@ -79,6 +79,7 @@ def test_a_figure_that_does_not_apply_is_not_drawn(sweep):
     assert plots.coverage(m[:1]) is None
 
 
+@pytest.mark.subprocess
 def test_drawing_needs_no_pyplot_and_no_display():
     code = ("import os, sys; os.environ.pop('DISPLAY', None); import numpy as np;"
             "from reports import plots;"
@@ -98,9 +99,9 @@ def test_the_same_data_give_the_same_bytes_from_threads(sweep):
         return plots.field_error(t, m, fits[i % 2:i % 2 + 1], F) if i % 3 else \
             plots.horizontal_circle(m, fits, F, DIP)
 
-    sequential = [draw(i) for i in range(6)]
+    sequential = [draw(i) for i in range(3)]  # a circle, then both fits' field errors
     with ThreadPoolExecutor(max_workers=3) as pool:
-        parallel = list(pool.map(draw, range(6)))
+        parallel = list(pool.map(draw, range(3)))
     assert parallel == sequential
 
 

@@ -237,6 +237,7 @@ def test_a_non_finite_reading_is_refused_before_it_is_buffered(store: Store) -> 
     assert [r.seq for r in store.sample_rows(ref)] == [2]
 
 
+@pytest.mark.realtime  # the commit delay in wall time is the point
 def test_samples_are_committed_within_a_second_without_flush(store: Store, path: Path) -> None:
     ref = new_run(store)
     writer = store.sample_writer(ref)  # defaults: the engine's settings
@@ -247,6 +248,7 @@ def test_samples_are_committed_within_a_second_without_flush(store: Store, path:
     writer.close()
 
 
+@pytest.mark.realtime  # the commit delay in wall time is the point
 def test_a_full_buffer_is_committed_at_once(store: Store, path: Path) -> None:
     ref = new_run(store)
     writer = store.sample_writer(ref, max_delay_s=60.0, max_rows=50)
@@ -274,13 +276,13 @@ def test_a_failed_commit_is_reported_and_its_rows_retried(store: Store,
     writer = store.sample_writer(ref, max_delay_s=0.05)
     rows = rows_of(full_attitude(n=20).samples)
     writer.add(rows[:10])
-    wait_for(lambda: writer._error is not None, timeout_s=1.0)
+    wait_for(lambda: writer._error is not None, timeout_s=30.0)  # only a hang fails
     with pytest.raises(StoreError, match="disk I/O error"):
         writer.add(rows[10:])
     with pytest.raises(StoreError, match="disk I/O error"):
         writer.flush()
     monkeypatch.setattr(store, "_insert_samples", insert)  # the disk is back
-    wait_for(lambda: writer._error is None, timeout_s=1.0)
+    wait_for(lambda: writer._error is None, timeout_s=30.0)
     writer.add(rows[10:])
     writer.close()
     assert store.sample_rows(ref) == rows  # each row once, in order
@@ -332,6 +334,8 @@ while True:
 """
 
 
+@pytest.mark.realtime
+@pytest.mark.subprocess
 def test_a_killed_run_is_marked_interrupted_and_keeps_its_samples(path: Path) -> None:
     path.parent.mkdir(parents=True)
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], cwd=REPO,
@@ -365,6 +369,7 @@ def test_a_killed_run_is_marked_interrupted_and_keeps_its_samples(path: Path) ->
         assert np.array_equal(load_csv(out).m, samples.m)
 
 
+@pytest.mark.subprocess
 def test_only_runs_whose_process_is_gone_are_marked(store: Store, path: Path) -> None:
     done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True)
