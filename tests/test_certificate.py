@@ -52,6 +52,14 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     yield {"folder": folder, "config": config_path, "runs": lab_runs(config_path)}
 
 
+# A short multi-position plan (3 revolutions at 120°/s: 4 CPU-s instead of 27 for the
+# default 8 at 30°/s) still calibrates the simulated sub well enough for every as-left check
+# to pass; the as-left verification at its 3 default tilts, 2 azimuths (24 checks); the
+# as-found one needs only to fail somewhere.  (The default plan: tests/test_procedures.py.)
+SHORT_CALIBRATION = ["tilts_deg=0,90", "reclamp_rolls_deg=90", "reclamp_tilts_deg=45",
+                     "rate_deg_s=120"]
+
+
 def lab_runs(config_path: Path, sealer: Any = None) -> dict[str, str]:
     """As found, calibration, as left on the simulated bench in lock-step (operator
     ``tester``), sealed by ``sealer`` if given; their uids by name."""
@@ -60,9 +68,10 @@ def lab_runs(config_path: Path, sealer: Any = None) -> dict[str, str]:
     with Store.open(config.store.path) as store, \
             open_bench(config, sim=True, lockstep=True) as bench:
         for name, procedure, sets in [
-                ("as_found", "verification", ["calibration=none", "samples_per_station=5"]),
-                ("calibration", "multi-position", []),
-                ("as_left", "verification", [])]:
+                ("as_found", "verification", ["calibration=none", "samples_per_station=5",
+                                              "tilts_deg=60", "azimuths_deg=0,180"]),
+                ("calibration", "multi-position", SHORT_CALIBRATION),
+                ("as_left", "verification", ["samples_per_station=5", "azimuths_deg=0,180"])]:
             proc = get_procedure(procedure)
             summary = execute_on(bench, proc, proc.resolve(sets), store,
                                  config.reference_field(), sim_operator(bench.sim), "tester",
@@ -144,10 +153,10 @@ def test_the_values_are_the_stored_ones(issued: dict[str, Any], lab: dict[str, A
         assert f"{v:.4f}" in text
     assert doc["number"] == issued["number"] and doc["item"]["serial"] == "SIM-000000"
     checks = doc["as_left"]["checks"]
-    assert len(checks) == 48 and all(c["U"] > 0 for c in checks)
+    assert len(checks) == 24 and all(c["U"] > 0 for c in checks)
     # with the survey's small uncertainty every check is decided, and this sub conforms
     assert {c["verdict"] for c in checks} == {"pass"}
-    assert "The item conforms: all 48 as-left checks" in text
+    assert "The item conforms: all 24 as-left checks" in text
     maxima = doc["max_U"]
     assert maxima["total field"] == max(c["U"] for c in checks
                                         if c["quantity"] == "total field")

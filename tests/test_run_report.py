@@ -30,6 +30,7 @@ from bench.samples import SampleSet
 from bench.store import Store
 from reports import plots
 from reports.html_report import completed_segments, render_run_report
+from tests.test_certificate import SHORT_CALIBRATION
 
 SWEEP_FIGURES = {"circle", "field", "heading", "convergence", "coverage"}
 MP_FIGURES = {"field", "coverage"}
@@ -44,8 +45,8 @@ def runs(tmp_path_factory) -> Iterator[SimpleNamespace]:
     with Store.open(path) as store:
         with open_bench(config, sim=True, lockstep=True) as bench:
             sweep = run(bench, store, "azimuth-sweep", "magnet_positions=1",
-                        "methods=lm,pso,auto", "iterations=30")
-            mp = run(bench, store, "multi-position", "rate_deg_s=60")
+                        "methods=lm,pso,auto", "iterations=30", "rate_deg_s=30")
+            mp = run(bench, store, "multi-position", *SHORT_CALIBRATION)
             check = run(bench, store, "verification", "tilts_deg=30,90",
                         "azimuths_deg=0,180", "samples_per_station=5")
         for summary in (sweep, mp, check):
@@ -84,6 +85,7 @@ def stored_parameters(text: str) -> dict[tuple[str, str], tuple[float, str]]:
     return {(m, p): (float(v), shown) for m, p, v, shown in cells}
 
 
+@pytest.mark.slow  # five figures drawn
 def test_the_sweep_report_shows_the_stored_results_its_figures_and_events(runs):
     store, sweep = runs.store, runs.sweep
     text = render_run_report(store, sweep.run.uid)
@@ -200,7 +202,7 @@ def no_part_files(folder: Path) -> bool:
 def test_report_writes_once_and_overwrites_only_with_force(runs, tmp_path, capsys,
                                                           monkeypatch):
     monkeypatch.chdir(tmp_path)
-    uid = runs.sweep.run.uid
+    uid = runs.check.run.uid  # the verification's report: one figure to draw, not five
     assert report(runs, uid) == 0
     default = tmp_path / f"{uid}.html"
     out, err = capsys.readouterr()
@@ -216,9 +218,9 @@ def test_report_writes_once_and_overwrites_only_with_force(runs, tmp_path, capsy
     assert err.startswith("magbench: error:")
     assert target.read_text() == "an older report\n"  # untouched
 
-    assert report(runs, str(runs.mp.run.id), "--out", str(target), "--force") == 0
+    assert report(runs, str(runs.check.run.id), "--out", str(target), "--force") == 0
     assert capsys.readouterr().out.strip() == str(target)
-    assert runs.mp.run.uid in target.read_text(encoding="utf-8")
+    assert uid in target.read_text(encoding="utf-8")
     assert no_part_files(tmp_path)
 
 

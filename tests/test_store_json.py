@@ -47,9 +47,10 @@ def cfg(tmp_path: Path, store: Store) -> str:
     return str(path)
 
 
+@pytest.mark.slow  # a lock-step drilling run, its export and a calibration
 def test_show_json_of_a_calibration_run_gives_calibrate_json_per_method(
         bench, store: Store, cfg: str, tmp_path: Path, capsys) -> None:
-    summary = run(bench, store, "drilling-sim", "duration_s=5", "methods=lm,auto")
+    summary = run(bench, store, "drilling-sim", "duration_s=2", "methods=lm,auto")
     assert summary.status == "finished", summary.outcome
     uid = summary.run.uid
     doc = magbench_json(capsys, "show", uid, "--json", "--config", cfg)
