@@ -62,6 +62,9 @@ class LivePlot(PlotextPlot):
         plt = self.plt
         plt.clear_data()
         plt.title("raw horizontal field: my against mx (µT)")
+        # a series takes its colour from the theme set when it is added: set it here, not
+        # only when the widget first renders (else the colour depends on which came first)
+        plt.theme(self._get_plotext_theme_name(self.app.theme))
         if xy:
             xs, ys = zip(*xy, strict=True)
             plt.scatter(list(xs), list(ys), marker="dot")
