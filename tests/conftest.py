@@ -2,6 +2,9 @@
 at a point of its own record stream (deterministic, unlike a watcher polling on the wall
 clock).
 
+The CPU check that keeps the tiers honest lives in ``cpu_check.py``; its hooks are
+registered here.
+
 The lock-step bench runs the real drivers over real Modbus TCP on loopback and a real pty;
 host and simulation share one ``LockstepClock``, so a run gives the same samples whatever
 the machine's load.
@@ -15,6 +18,15 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from cpu_check import (  # noqa: F401 (the CPU check's hooks and fixture, registered here)
+    cpu_budget,
+    pytest_addoption,
+    pytest_configure,
+    pytest_runtest_logreport,
+    pytest_runtest_makereport,
+    pytest_runtest_setup,
+    pytest_terminal_summary,
+)
 
 from bench import records as rec
 from bench.app.runner import execute_on
@@ -65,3 +77,4 @@ def when_recorded(segment: str, n: int, action: Callable[[], object]) -> rec.Sub
     """A subscriber that runs ``action`` once ``n`` samples of ``segment`` were handed on
     (in the acquisition's thread, at a point of the run that lock-step makes exact)."""
     return rec.after_samples(n, action, segment)
+
