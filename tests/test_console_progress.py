@@ -29,6 +29,12 @@ def test_every_procedure_plans_its_defaults(name: str) -> None:
     assert 0 < plan.acquisition_fraction <= 1
 
 
+# What the plan does not count: each step ends at a poll (20 ms), and each recording ends
+# when its last sample is handed on and paired (up to a sample period, the acquisition's
+# 50 ms tick and an encoder poll after the planned end); a sweep has a few of each
+PLAN_SLACK_S = 0.25
+
+
 class Watch:
     """Subscribes after the model: at each step's start, the model's motion left."""
 
@@ -61,7 +67,7 @@ def test_the_plan_names_the_runs_steps_and_predicts_their_time(bench, store, nam
     solving = [r.t_s for r in watch.records if isinstance(r, rec.Progress) and r.method]
     end = solving[0] if solving else watch.records[-1].t_s  # the acquisition's end
     for step, t, predicted in watch.left:  # the lock-step bench does what was planned
-        assert predicted == pytest.approx(end - t, abs=0.15), step
+        assert predicted == pytest.approx(end - t, abs=PLAN_SLACK_S), step
     assert plan.solves == tuple(PlannedSolve(m) for m in get_procedure(name).resolve(
         list(overrides)).get("methods", ()))
 
