@@ -224,13 +224,14 @@ def test_a_disk_full_from_the_first_record_still_ends_the_run_failed(store: Stor
 def test_a_disk_full_run_through_the_cli_is_one_line_and_exit_1(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
     """As the technician sees it (the CLI in-process): the store capped a few pages above
-    its size at open."""
+    its size at open (4: full about a third into the revolution, with room left for the
+    small end record; at 8 it filled at the run's very end and the end itself failed)."""
     _open = Store.open.__func__
 
     def capped(cls, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
         s = _open(cls, *a, **k)
         n = s._conn.execute("PRAGMA page_count").fetchone()[0]
-        s._conn.execute(f"PRAGMA max_page_count = {n + 8}")
+        s._conn.execute(f"PRAGMA max_page_count = {n + 4}")
         return s
 
     monkeypatch.chdir(tmp_path)
