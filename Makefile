@@ -10,7 +10,9 @@ STAMP  := $(VENV)/.installed
 # everything else runs on JOBS workers, a file to a worker (--dist loadfile: a file's
 # module-scoped fixtures, e.g. one lock-step run read by many tests, are built once).
 # An unmarked test is the fast tier: tests/conftest.py fails one over 2 CPU-s.
-PYTEST   := $(BIN)/python -m pytest
+# ARGS: more pytest options, e.g. make test ARGS="--durations=50 --cpu-report=40"
+ARGS     ?=
+PYTEST   := $(BIN)/python -m pytest $(ARGS)
 JOBS     ?= 2
 PARALLEL := -n $(JOBS) --dist loadfile
 SERIAL   := realtime or subprocess or cluster
