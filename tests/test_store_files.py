@@ -185,7 +185,9 @@ def test_a_disk_full_mid_run_fails_the_run_keeps_its_samples_and_stops_the_table
         cap(store)  # ... and then the disk is full
 
     with pytest.raises(StoreWriteError) as info:
-        run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm", "rate_deg_s=30",
+        # the paper's 60 s revolution: the writer meets the full disk on its next commit (0.5 s
+        # of wall time later), which must come well before the revolution's end
+        run(bench, store, "azimuth-sweep", "magnet_positions=1", "methods=lm",
             subscribers=[when_recorded("rev 1", 200, disk_full)])
     message = str(info.value)
     assert "\n" not in message
@@ -237,7 +239,7 @@ def test_a_disk_full_run_through_the_cli_is_one_line_and_exit_1(
     with monkeypatch.context() as m:
         m.setattr(Store, "open", classmethod(capped))
         code = cli.main(["run", "azimuth-sweep", "--sim", "--lockstep", "--set", "methods=lm",
-                         "--set", "magnet_positions=1", "--set", "rate_deg_s=30"])
+                         "--set", "magnet_positions=1"])  # 60 s: it fills mid-revolution
     out, err = capsys.readouterr()
     assert code == 1, out + err
     line = one_error_line(err)
