@@ -43,6 +43,11 @@ class Watch:
                               self.model.state.motion_left_s(record.t_s)))
 
 
+# The plan is the motion; the acquisition's end (the solving's start) follows the last move
+# by the frames still in flight: up to 4 periods of the sub's 20 Hz (3 seen).
+ACQUISITION_TAIL_S = 4 / 20
+
+
 @pytest.mark.parametrize(("name", "overrides"), [
     pytest.param("azimuth-sweep", ("magnet_positions=2", "rate_deg_s=60", "methods=lm"),
                  marks=pytest.mark.slow),
@@ -61,7 +66,7 @@ def test_the_plan_names_the_runs_steps_and_predicts_their_time(bench, store, nam
     solving = [r.t_s for r in watch.records if isinstance(r, rec.Progress) and r.method]
     end = solving[0] if solving else watch.records[-1].t_s  # the acquisition's end
     for step, t, predicted in watch.left:  # the lock-step bench does what was planned
-        assert predicted == pytest.approx(end - t, abs=0.15), step
+        assert predicted == pytest.approx(end - t, abs=ACQUISITION_TAIL_S), step
     assert plan.solves == tuple(PlannedSolve(m) for m in get_procedure(name).resolve(
         list(overrides)).get("methods", ()))
 
