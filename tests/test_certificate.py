@@ -55,7 +55,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 # A short multi-position plan (3 revolutions at 120°/s: 4 CPU-s instead of 27 for the
 # default 8 at 30°/s) still calibrates the simulated sub well enough for every as-left check
 # to pass; the as-left verification at its 3 default tilts, 2 azimuths (24 checks); the
-# as-found one needs only to fail somewhere.  (The default plan: tests/test_procedures.py.)
+# as-found one needs only to fail somewhere.  (The default attitudes: test_procedures.py.)
 SHORT_CALIBRATION = ["tilts_deg=0,90", "reclamp_rolls_deg=90", "reclamp_tilts_deg=45",
                      "rate_deg_s=120"]
 

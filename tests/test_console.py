@@ -23,6 +23,7 @@ from bench.config import BenchConfig, StoreConfig, TurntableConfig
 from bench.store import Store
 
 FAST_SWEEP = {"magnet_positions": "1", "methods": "lm", "rate_deg_s": "30"}
+WHOLE_SWEEP = {**FAST_SWEEP, "rate_deg_s": "60"}  # for a run to its end: a 7 s revolution
 
 
 OPEN_APPS: list[MagbenchConsole] = []
@@ -115,7 +116,7 @@ def test_a_sweep_launched_from_the_form_answers_its_prompts_and_the_bar_advances
     async def run() -> None:
         app = make_app(tmp_path)
         async with app.run_test(size=(80, 24)) as pilot:
-            await start_sweep(pilot, app, **FAST_SWEEP)
+            await start_sweep(pilot, app, **WHOLE_SWEEP)
             seen = []
             prompts = 0
             while app.last_summary is None:
@@ -133,7 +134,7 @@ def test_a_sweep_launched_from_the_form_answers_its_prompts_and_the_bar_advances
             assert "finished" in str(main(app, "#message").render())
         run_ = stored_run(tmp_path)
         assert run_.status == "finished" and run_.operator == "Ada Lane"
-        assert run_.parameters["rate_deg_s"] == 30.0
+        assert run_.parameters["rate_deg_s"] == 60.0
 
     scenario(run)
 

@@ -11,7 +11,7 @@ from bench.chain import verify_run
 from bench.keys import KeyStore
 from bench.store import Store
 from tests.test_console import (
-    FAST_SWEEP,
+    WHOLE_SWEEP,
     answer,
     dialog_open,
     make_app,
@@ -30,7 +30,7 @@ def test_a_console_run_is_sealed_by_the_bench_key(tmp_path: Path) -> None:
     async def run() -> None:
         app = make_app(tmp_path, sealer=keys.bench_signer("bench-secret"))
         async with app.run_test(size=(80, 24)) as pilot:
-            await start_sweep(pilot, app, **FAST_SWEEP)
+            await start_sweep(pilot, app, **WHOLE_SWEEP)
             while app.last_summary is None:
                 await wait_for(pilot, lambda: dialog_open(app) or app.last_summary is not None)
                 if app.last_summary is None:

@@ -4,8 +4,10 @@ store.  Faults are injected at a point of the run's own record stream, so every 
 is exact on any machine.
 
 The runs are shortened by their parameters where the claim does not need the default plan
-(revolutions at 30°/s, a 15 s drilling spin); the default multi-position plan itself is run
-once, end to end.  Each lock-step run costs seconds of CPU: those tests are marked ``slow``.
+(revolutions at 30°/s, a 15 s drilling spin); the multi-position plan's default attitudes
+are run once, end to end, at 60°/s (its K within 5e-4 and b within 0.04 µT of the truth:
+the limits below keep a margin of 4 and more).  Each lock-step run costs seconds of CPU:
+those tests are marked ``slow``.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def test_azimuth_sweep_flags_single_axis_data_and_tracks_the_encoder(bench, stor
 
 @pytest.mark.slow
 def test_multi_position_then_verification_reach_the_noise_floor(bench, store):
-    calib = run(bench, store, "multi-position")
+    calib = run(bench, store, "multi-position", "rate_deg_s=60")  # 8 revolutions of 6 s
     assert calib.status == "finished", calib.outcome
     assert calib.results["auto"]["identifiable"]
     truth = bench.sim.physics.errors
