@@ -22,9 +22,9 @@ from pathlib import Path
 from targets import parse
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ("optimizers.py", "sim_revolution.py", "frame_parser.py", "sensor_parse.py",
-           "sensor_reply_latency.py", "modbus_poll.py", "store_write.py", "lockstep_run.py",
-           "uncertainty_mc.py", "nightly_campaign.py")
+SCRIPTS = ("optimizers.py", "optimizer_shapes.py", "sim_revolution.py", "frame_parser.py",
+           "sensor_parse.py", "sensor_reply_latency.py", "modbus_poll.py", "store_write.py",
+           "lockstep_run.py", "uncertainty_mc.py", "nightly_campaign.py")
 
 
 @dataclass

@@ -39,6 +39,13 @@ def plane_heading_error_deg(B_true: Array, B_est: Array, axis: Array) -> Array:
     return survey.angle_diff_deg(plane_heading_deg(B_est, axis), plane_heading_deg(B_true, axis))
 
 
+def without_constant_deg(err_deg: Array) -> Array:
+    """Angle errors less their circular mean, wrapped to ±180°: what is left when a
+    constant reference (the heading reference of a one-axis fit) is not scored."""
+    mean = np.degrees(np.angle(np.mean(np.exp(1j * np.radians(err_deg)))))
+    return survey.angle_diff_deg(np.asarray(err_deg, float), mean)
+
+
 def parameter_errors(K: Array, b: Array, K_true: Array, b_true: Array) -> tuple[float, float]:
     """(largest relative error of K's elements w.r.t. ‖K_true‖ max, largest |b − b_true| µT)."""
     k_err = float(np.max(np.abs(K - K_true)) / np.max(np.abs(K_true)))

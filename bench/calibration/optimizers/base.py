@@ -58,3 +58,15 @@ def clip_(x: Array, lb: Array, ub: Array) -> Array:
     np.maximum(x, lb, out=x)
     np.minimum(x, ub, out=x)
     return x
+
+
+
+def evaluations_to_reach(history: Array, evaluations: int, startup: int,
+                         factor: float = 1.1) -> int:
+    """Evaluations a search spent until its best objective first came within ``factor`` ×
+    its final value: ``startup`` (those before the first iteration, e.g. ISO's 2N) plus
+    an equal share of the rest per iteration."""
+    history = np.asarray(history, float)
+    per_iteration = (evaluations - startup) / len(history)
+    first = int(np.argmax(history <= factor * history[-1]))
+    return int(round(startup + per_iteration * (first + 1)))
