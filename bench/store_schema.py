@@ -436,7 +436,8 @@ class StoredResult:
         axis = o.get("rotation_axis")
         obs = Observability(o["identifiable"], o["rank"],
                             math.inf if o["condition"] is None else o["condition"],
-                            list(o["unobservable"]), None if axis is None else np.array(axis))
+                            list(o["unobservable"]), None if axis is None else np.array(axis),
+                            o.get("identified", ""))
         return CalibrationResult(self.method, self.model, self.K.copy(), self.b.copy(),
                                  self.field_ref_uT, self.dip_ref_deg, dict(self.metrics), obs,
                                  self.runtime_s, self.evaluations, self.seed,

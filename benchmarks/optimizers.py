@@ -101,7 +101,7 @@ def median_rows(rows: list[ComparisonRow]) -> ComparisonRow:
     return ComparisonRow(first.dataset, first.method, first.model, med("runtime_s"),
                          med("objective"), med("field_rms_uT"), med("angle_error_deg"),
                          med("k_error"), med("b_error_uT"),
-                         all(r.identifiable for r in rows))
+                         all(r.identifiable for r in rows), any(r.warned for r in rows))
 
 
 # --- the paper's comparison, reported beside its figures (not judged) -------------------

@@ -48,6 +48,7 @@ class ComparisonRow:
     k_error: float
     b_error_uT: float
     identifiable: bool
+    warned: bool = False  # the result carries a warning (unfit to certify)
 
 
 def angle_error(data: KnownTruth, K: np.ndarray, b: np.ndarray) -> float:
@@ -72,7 +73,8 @@ def row_for(name: str, data: KnownTruth, result: CalibrationResult) -> Compariso
                          float(objective(pack(result.K, result.b))[0]),
                          result.metrics["field_error_rms_uT"],
                          angle_error(data, result.K, result.b),
-                         k_err, b_err, result.observability.identifiable)
+                         k_err, b_err, result.observability.identifiable,
+                         bool(result.warnings))
 
 
 def compare(name: str, data: KnownTruth, methods: tuple[str, ...], seed: int = 0,
@@ -95,7 +97,7 @@ def uncalibrated_row(name: str, data: KnownTruth) -> ComparisonRow:
 
 
 HEADER = ("data", "method", "model", "time ms", "objective", "|B| rms µT", "angle rms °",
-          "K err %", "b err µT", "identified")
+          "K err %", "b err µT", "identified", "warned")
 
 
 def format_table(rows: list[ComparisonRow], floors: dict[str, float] | None = None) -> str:
@@ -105,9 +107,10 @@ def format_table(rows: list[ComparisonRow], floors: dict[str, float] | None = No
         lines.append((r.dataset, r.method, r.model, f"{r.runtime_s * 1e3:.1f}",
                       f"{r.objective:.4g}", f"{r.field_rms_uT:.3f}", f"{r.angle_error_deg:.3f}",
                       f"{100 * r.k_error:.3f}", f"{r.b_error_uT:.3f}",
-                      "yes" if r.identifiable else "no"))
+                      "yes" if r.identifiable else "no", "yes" if r.warned else "no"))
     for name, floor in (floors or {}).items():
-        lines.append((name, "truth", "noise floor", "", "", "", f"{floor:.3f}", "", "", ""))
+        lines.append((name, "truth", "noise floor", "", "", "", f"{floor:.3f}", "", "", "",
+                      ""))
     widths = [max(len(row[i]) for row in lines) for i in range(len(HEADER))]
     out = ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip()
            for row in lines]

@@ -9,10 +9,9 @@ from scipy import linalg
 from bench.calibration import calibrate
 from bench.calibration import lm as classical
 from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid, initial_guess
-from bench.calibration.evaluation import parameter_errors
-from bench.calibration.params import pack, unpack
+from bench.calibration.evaluation import parameter_errors, plane_heading_error_deg
+from bench.calibration.params import apply, pack, unpack
 from bench.calibration.residuals import FieldResiduals
-from bench.errors import UserInputError
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 from sim_drivers.physics import SensorErrors
 
@@ -96,12 +95,16 @@ def test_start_point_uses_the_ellipsoid_on_full_attitude(full):
     assert k_err < 0.01 and b_err < 0.5
 
 
-def test_lm_on_noise_free_planar_data_refuses_with_a_hint():
-    """The contract on one-axis data: no silent garbage from ``lm``, a UserInputError that
-    points to ``--method auto``."""
+def test_lm_on_noise_free_planar_data_fits_the_sub_model():
+    """The contract on one-axis data: no silent garbage from ``lm``; it fits the sub-model
+    ``auto`` fits (issue 20), exact on noise-free data up to the heading reference."""
     d = single_axis_sweep(400, seed=0, truth=NOISE_FREE)
-    with pytest.raises(UserInputError, match="auto"):
-        calibrate(d.samples, "lm", field_uT=d.field_uT, dip_deg=d.dip_deg)
+    res = calibrate(d.samples, "lm", field_uT=d.field_uT, dip_deg=d.dip_deg)
+    assert res.model == "planar" and res.observability.identified == "heading-plane"
+    assert not res.observability.identifiable
+    err = plane_heading_error_deg(d.B_true, apply(res.K, res.b, d.samples.m),
+                                  d.rotation_axis)
+    assert np.ptp(err) < 1e-3
 
 
 # --- Levenberg–Marquardt ----------------------------------------------------------------

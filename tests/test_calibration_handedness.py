@@ -116,10 +116,12 @@ def test_right_handed_full_attitude_has_no_warning():
 
 
 def test_a_search_that_did_not_converge_is_a_warning():
-    """SO on dual-axis sweeps without roll ends far from any fit (field error ~4 µT):
-    said in observability, and a warning, so that nobody certifies it."""
+    """SO in the paper's box on dual-axis sweeps without roll ends far from any fit
+    (field error ~4 µT): said in observability, and a warning, so that nobody certifies
+    it."""
     data = dual_axis_sweeps(300, seed=0)
-    res = run(data, "so", seed=0)
+    res = calibrate(data.samples, "so", field_uT=data.field_uT, dip_deg=data.dip_deg, seed=0,
+                    search="paper")
     assert res.metrics["field_error_rms_uT"] > 1.0
     assert any(w.startswith("the solution does not fit the data") for w in res.warnings)
     good = run(data, "lm")

@@ -7,6 +7,7 @@ import pytest
 
 from bench.calibration import calibrate
 from bench.calibration.evaluation import parameter_errors, plane_heading_error_deg, rms
+from bench.calibration.lm import calibrate_lm
 from bench.calibration.observability import assess, describe_axis, rotation_axis
 from bench.calibration.params import apply, pack, unpack
 from bench.calibration.reduced import fit_planar
@@ -95,9 +96,15 @@ def test_single_axis_sweep_is_not_identifiable(sweep):
     text = " ".join(obs.unobservable)
     assert "one axis" in text and "sensor z" in text
     assert any(s.startswith("not determined:") for s in obs.unobservable)
-    # the symptom the domain notes warn about: a tiny magnitude error, offsets far off
-    assert res.metrics["field_error_rms_uT"] < 0.2
-    assert np.max(np.abs(res.b - sweep.truth.b)) > 20.0
+    # lm fits the sub-model there (issue 20): the heading plane is what is identified
+    assert res.model == "planar" and obs.identified == "heading-plane"
+    # the symptom the domain notes warn about, of the full model: a tiny magnitude error,
+    # offsets far off
+    full_fit = calibrate_lm(sweep.samples.g, sweep.samples.m, sweep.field_uT, sweep.dip_deg)
+    K, b = unpack(full_fit.theta)
+    assert np.sqrt(np.mean((np.linalg.norm(apply(K, b, sweep.samples.m), axis=1)
+                            - sweep.field_uT) ** 2)) < 0.2
+    assert np.max(np.abs(b - sweep.truth.b)) > 20.0
 
 
 def test_assess_at_the_truth_of_a_sweep_is_still_not_identifiable(sweep):

@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--seed", type=_SEED, metavar="N")
     cal.add_argument("--population", type=_POPULATION, default=20, metavar="N")
     cal.add_argument("--iterations", type=_ITERATIONS, default=600, metavar="N")
+    cal.add_argument("--search", choices=("data", "paper"), default="data",
+                     help="how pso, so and iso search: coordinates and box from the data "
+                          "(data) or the paper's eq. 12 box, plain coordinates and ISO's "
+                          "literal eq. 17 (paper)")
     cal.add_argument("--robust", choices=("soft_l1", "huber", "cauchy"),
                      help="robust loss for --method lm")
     cal.add_argument("--thermal", choices=("auto", "off", "linear"), default="auto",
@@ -261,7 +265,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         result = calibrate(samples, args.method, field_uT=ref.total_uT, dip_deg=ref.dip_deg,
                            seed=args.seed, population=args.population,
                            iterations=args.iterations, robust_loss=args.robust,
-                           thermal=args.thermal)
+                           thermal=args.thermal, search=args.search)
     except np.linalg.LinAlgError as exc:
         raise UserInputError(
             f"{args.method}: the solver broke down on these data ({exc}); the readings do not "
@@ -280,7 +284,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def format_summary(path: Path, n: int, source: str, result) -> str:
     m = result.metrics
     obs = result.observability
-    verdict = "all 12 parameters identified" if obs.identifiable else "NOT identifiable"
+    rank = f"rank {obs.rank}/12, condition {obs.condition:.3g}"
+    if obs.identified == "full":
+        verdict = f"all 12 parameters identified ({rank})"
+    elif obs.identified == "heading-plane":
+        verdict = ("heading identified in the rotation plane (sub-model); full model not "
+                   f"identifiable: {rank}, because")
+    else:
+        verdict = f"NOT identifiable ({rank})"
     K = np.array2string(result.K, precision=6, suppress_small=True, prefix="  K = ")
     lines = [
         f"{path}: {n} samples, method {result.method} ({result.model} model)",
@@ -289,7 +300,7 @@ def format_summary(path: Path, n: int, source: str, result) -> str:
         "  b = " + np.array2string(result.b, precision=4, suppress_small=True) + " µT",
         f"field error: rms {m['field_error_rms_uT']:.4f} µT, max {m['field_error_max_uT']:.4f}"
         f" µT; dip error rms {m['dip_error_rms_deg']:.4f}°",
-        f"observability: {verdict} (rank {obs.rank}/12, condition {obs.condition:.3g})",
+        f"observability: {verdict}",
     ]
     lines += [f"  - {msg}" for msg in obs.unobservable]
     lines += [f"note: {note}" for note in result.notes]

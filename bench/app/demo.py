@@ -84,6 +84,7 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
                 written.append(csv)
         truth_K, truth_b = bench.sim.physics.errors.K, bench.sim.physics.errors.b
         lab = _lab_result(store, rows)
+        stored = _sweep_results(store, rows)
         documents, verification = _documents(store, config, keys, data_dir, rows)
         written += documents
     lines = [f"magbench demo on the simulated bench (speed ×{speed:g}), reference field "
@@ -103,14 +104,17 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
     if sweep is not None and sweep.results:
         lines.append("")
         lines.append("azimuth sweep, methods compared (heading against the encoder, "
-                     "one reference per revolution):")
+                     "one reference per revolution; warned: the result carries a warning, "
+                     "do not use it):")
         for method, r in sweep.results.items():
             if "error" in r:
                 lines.append(f"  {method:5} no solution: {r['error']}")
                 continue
-            lines.append(f"  {method:5} |B| rms {r['field_error_rms_uT']:7.3f} µT   heading "
+            lines.append(f"  {method:5} {r.get('model', ''):6} |B| rms "
+                         f"{r['field_error_rms_uT']:7.3f} µT   heading "
                          f"{r.get('heading_vs_encoder_rms_deg', float('nan')):7.3f}° rms   "
-                         f"{'identified' if r['identifiable'] else 'not identifiable'}")
+                         f"identified {_identified(r, stored.get(method)):13} warned "
+                         f"{'yes' if method in stored and stored[method].warnings else 'no'}")
     if verification is not None:
         lines.append("")
         lines.append(f"demo keys in {keys.folder} (passphrase {DEMO_PASSPHRASE!r}, for the "
@@ -195,6 +199,21 @@ def _documents(store: Store, config: BenchConfig, keys: KeyStore, data_dir: Path
         written += paths.values()
         return written, verify_certificate(paths[f"{cert.number}.pdf"], keys, store)
     return written, None
+
+
+def _sweep_results(store: Store, rows) -> dict:
+    """The azimuth sweep's stored results by method (their warnings and observability)."""
+    sweep = dict(rows).get("azimuth-sweep")
+    if sweep is None or sweep.status != "finished":
+        return {}
+    return {r.method: r for r in store.results(sweep.run)}
+
+
+def _identified(row: dict, stored) -> str:
+    """``full``, ``heading-plane`` or ``none`` (``observability.identified``)."""
+    if stored is not None and stored.observability.get("identified"):
+        return stored.observability["identified"]
+    return "full" if row.get("identifiable") else "none"
 
 
 def _lab_result(store: Store, rows):

@@ -22,20 +22,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import least_squares
 
-from bench.calibration import handedness, screening
+from bench.calibration import convergence, handedness, screening
 from bench.calibration import lm as classical
 from bench.calibration import thermal as temperature
 from bench.calibration.auto import AutoFit, solve
-from bench.calibration.bounds import BOXES, ShiftedObjective, search_box
 from bench.calibration.metrics import field_metrics
-from bench.calibration.objective import PaperObjective
 from bench.calibration.observability import Observability, assess
 from bench.calibration.optimizers import OPTIMIZERS
-from bench.calibration.optimizers.base import IterationCallback
+from bench.calibration.optimizers.base import IterationCallback, OptimizerResult
 from bench.calibration.params import pack, unpack
+from bench.calibration.reduced import _fit_ellipse, fit_planar
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.screening import Outliers
+from bench.calibration.search import (
+    ISO_OPTIONS,
+    SEARCHES,
+    SearchSpace,
+    full_space,
+    planar_space,
+)
 from bench.calibration.thermal import Thermal
 from bench.errors import UserInputError
 from bench.samples import MIN_SAMPLES, SampleSet
@@ -43,7 +50,7 @@ from bench.samples import MIN_SAMPLES, SampleSet
 Array = NDArray[np.float64]
 METHODS = ("pso", "so", "iso", "lm", "auto")
 THERMAL_MODES = temperature.MODES
-SEARCH_BOXES = BOXES
+SEARCH_BOXES = SEARCHES
 NOT_A_FIT = "the solution does not fit the data"  # observability's verdict on a failed search
 
 
@@ -106,8 +113,9 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
               ) -> CalibrationResult:
     """Solve for K and b with the chosen method.
 
-    ``thermal`` is ``auto``, ``off`` or ``linear`` (see ``thermal.py``); ``search`` the
-    optimisers' box: ``data`` (from the ellipsoid fit) or ``paper`` (eq. 12, ±2 and ±50 µT).
+    ``thermal`` is ``auto``, ``off`` or ``linear`` (see ``thermal.py``); ``search`` how
+    the optimisers search (``search.py``): ``data`` (coordinates and box from the data) or
+    ``paper`` (eq. 12's box, ±2 and ±50 µT, in plain coordinates, ISO's literal eq. 17).
     ``progress(done, iterations)`` hears a population search's iterations (about 100 calls
     a search; auto's only if it falls back to ISO); the result does not depend on it.
     """
@@ -128,13 +136,9 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
                  progress=progress if method == "auto" else None)
     if method in OPTIMIZERS:
         sol = _optimise(kept, method, field_uT, dip_deg, seed, population, iterations, search,
-                        progress)
+                        auto, progress)
     elif method == "lm":
-        t0 = time.perf_counter()
-        fit = classical.calibrate_lm(g, m, field_uT, dip_deg, loss=robust_loss or "linear")
-        if fit.start != "ellipsoid":
-            notes.append("the ellipsoid fit failed; started from the mean reading")
-        sol = _Solution(fit.theta, fit.evaluations, time.perf_counter() - t0)
+        sol = _classical(kept, field_uT, dip_deg, robust_loss, auto, notes)
     else:
         sol = _Solution(auto.theta, auto.evaluations, 0.0, auto.model, auto.history)
     _check_invertible(method, sol.theta)
@@ -155,6 +159,12 @@ def calibrate(samples: SampleSet, method: str = "auto", *, field_uT: float, dip_
         K, hand = handedness.resolve(K, residuals.g_unit)
     m_ref = step.thermal.raw_at_reference(m, kept.temp_c, b)
     observability = _observability(g, m_ref, K, b, field_uT, dip_deg, auto, sol.model, hand)
+    if method in OPTIMIZERS:
+        _judge_convergence(observability, g, m, pack(K, b), auto, sol.model, field_uT,
+                           dip_deg)
+    if any(msg.startswith(NOT_A_FIT) for msg in observability.unobservable):
+        observability.identifiable = False  # no fit identifies anything
+    observability.identified = _identified(observability, sol.model)
     notes += hand.notes()
     warnings += hand.warnings()
     warnings += [f"{msg}; do not use this calibration (try --method auto)"
@@ -183,7 +193,7 @@ def _check_arguments(samples: SampleSet, method: str, population: int, iteration
     if thermal not in THERMAL_MODES:
         raise UserInputError(f"--thermal {thermal}: choose one of {', '.join(THERMAL_MODES)}")
     if search not in SEARCH_BOXES:
-        raise UserInputError(f"search box {search!r}: choose one of {', '.join(SEARCH_BOXES)}")
+        raise UserInputError(f"--search {search}: choose one of {', '.join(SEARCH_BOXES)}")
     if thermal == "linear":
         if samples.temp_c is None:
             raise UserInputError("--thermal linear needs a temp_c column in the samples")
@@ -194,18 +204,94 @@ def _check_arguments(samples: SampleSet, method: str, population: int, iteration
 
 def _optimise(samples: SampleSet, method: str, field_uT: float, dip_deg: float,
               seed: int | None, population: int, iterations: int, search: str,
-              progress: IterationCallback | None = None) -> _Solution:
-    """A population optimiser on the paper's objective, in a box centred on 0 (the box
-    from the data, shifted: see ``bounds.py``)."""
-    box = search_box(samples.m, field_uT, search)
-    objective = ShiftedObjective(PaperObjective(samples.g, samples.m, field_uT, dip_deg),
-                                 box.centre)
-    opt = OPTIMIZERS[method](objective, box.lb - box.centre, box.ub - box.centre,
-                             population=population, iterations=iterations, seed=seed,
-                             callback=progress, every=progress_every(iterations))
-    theta = opt.x + box.centre
-    return _Solution(theta, opt.evaluations, opt.runtime_s, history=opt.history,
-                     bound_hits=box.hits(theta))
+              auto: AutoFit, progress: IterationCallback | None = None) -> _Solution:
+    """A population optimiser on the paper's objective, on the model ``auto`` chose: the
+    full model, or on one-axis data the planar sub-model (eq. 4 on the in-plane field;
+    eq. 7 fixes the axial field's prior and, on a spin, the in-plane mirror, and says
+    nothing else the data determine).  Where and how it searches: ``search.py``."""
+    g, m = samples.g, samples.m
+
+    def run(space: SearchSpace) -> OptimizerResult:
+        options = {"options": ISO_OPTIONS[search]} if method == "iso" else {}
+        return OPTIMIZERS[method](space.objective, space.lb, space.ub, population=population,
+                                  iterations=iterations, seed=seed, callback=progress,
+                                  every=progress_every(iterations), **options)
+
+    if auto.model == "planar" and auto.single is not None:
+        found: list[tuple[OptimizerResult, SearchSpace]] = []
+        plane = auto.single.plane
+
+        def ellipse(p: Array, radius: float, sqrt_w: Array) -> tuple[Array, int]:
+            space = planar_space(p, radius, plane.basis @ plane.centre, method, search)
+            opt = run(space)
+            found.append((opt, space))
+            return space.to_model(opt.x), opt.evaluations
+
+        fit = fit_planar(g, m, auto.single, field_uT, dip_deg, ellipse=ellipse)
+        opt, space = found[0]
+        return _Solution(fit.theta, fit.evaluations, opt.runtime_s, "planar", opt.history,
+                         space.hits(opt.x))
+    space = full_space(g, m, field_uT, dip_deg, method, search)
+    opt = run(space)
+    return _Solution(space.to_model(opt.x), opt.evaluations, opt.runtime_s,
+                     history=opt.history, bound_hits=space.hits(opt.x))
+
+
+def _classical(samples: SampleSet, field_uT: float, dip_deg: float, robust_loss: str | None,
+               auto: AutoFit, notes: list[str]) -> _Solution:
+    """``lm``: the classical fit of the model ``auto`` chose, on every sample kept."""
+    g, m = samples.g, samples.m
+    t0 = time.perf_counter()
+    if auto.model == "planar" and auto.single is not None:
+        ellipse = None if robust_loss is None else robust_ellipse(robust_loss)
+        fit = fit_planar(g, m, auto.single, field_uT, dip_deg, ellipse=ellipse)
+        return _Solution(fit.theta, fit.evaluations, time.perf_counter() - t0, "planar")
+    lm_fit = classical.calibrate_lm(g, m, field_uT, dip_deg, loss=robust_loss or "linear")
+    if lm_fit.start != "ellipsoid":
+        notes.append("the ellipsoid fit failed; started from the mean reading")
+    return _Solution(lm_fit.theta, lm_fit.evaluations, time.perf_counter() - t0)
+
+
+def robust_ellipse(loss: str):
+    """The planar ellipse fitted with a robust loss: least squares first, then ``loss``
+    with the scale its residuals give (as ``lm.calibrate_lm`` does for the full model)."""
+
+    def fit(p: Array, radius: float, sqrt_w: Array) -> tuple[Array, int]:
+        start, evaluations = _fit_ellipse(p, radius, sqrt_w)
+
+        def residual(q: Array) -> Array:
+            S = np.array([[q[0], q[1]], [q[1], q[2]]])
+            return (np.linalg.norm((p - q[3:]) @ S.T, axis=1) - radius) * sqrt_w
+
+        res = least_squares(residual, start, loss=loss, method="trf", x_scale="jac",
+                            f_scale=classical.robust_scale(residual(start)), max_nfev=2000)
+        return res.x, evaluations + int(res.nfev)
+
+    return fit
+
+
+def _judge_convergence(obs: Observability, g: Array, m: Array, theta: Array, auto: AutoFit,
+                       model: str, field_uT: float, dip_deg: float) -> None:
+    """An optimiser's result against the classical optimum of the same model,
+    ``auto``'s fit (``convergence.py``): neither within the noise of its residuals nor
+    as good on the paper's objective, the result is no calibration."""
+    if any(msg.startswith(NOT_A_FIT) for msg in obs.unobservable):
+        return  # said already, more plainly
+    axis = auto.single.axis if auto.single is not None else None
+    verdict = convergence.check(g, m, theta, auto.theta, model, axis, field_uT, dip_deg,
+                                clean=~auto.disturbed)
+    if not verdict.converged:
+        obs.unobservable.append(verdict.message())
+        obs.identifiable = False
+
+
+def _identified(obs: Observability, model: str) -> str:
+    """What the data identified: ``full`` (all 12), ``heading-plane`` (the planar
+    sub-model, fitted) or ``none``."""
+    if obs.identifiable:
+        return "full"
+    failed = any(msg.startswith(NOT_A_FIT) for msg in obs.unobservable)
+    return "heading-plane" if model == "planar" and not failed else "none"
 
 
 def progress_every(iterations: int) -> int:

@@ -23,7 +23,7 @@ from bench.calibration.optimizers import OPTIMIZERS
 from bench.calibration.optimizers.base import IterationCallback
 from bench.calibration.reduced import fit_planar
 from bench.calibration.residuals import FieldResiduals
-from bench.calibration.single_axis import detect
+from bench.calibration.single_axis import SingleAxis, detect
 from bench.samples import SampleSet
 
 Array = NDArray[np.float64]
@@ -42,6 +42,10 @@ class AutoFit:
     disturbed: Mask  # samples left out as disturbed stretches
     history: Array | None = None
     handedness_from_data: bool = True  # planar model: did the data fix the in-plane mirror?
+    # the classical fit of the same model on every sample kept (no re-weighting): what the
+    # other methods' results are judged against (``convergence.py``)
+    reference: Array | None = None
+    single: SingleAxis | None = None  # the one-axis rotation, for the planar model
 
 
 def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None = None,
@@ -56,9 +60,10 @@ def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None 
             fit = fit_planar(g, m, single, field_uT, dip_deg, weights=weights)
             return fit.theta, fit.evaluations, [fit.residual, fit.off_plane]
 
-        theta, evaluations, channels, flagged = reweighted(planar, samples, notes)
+        theta, evaluations, channels, flagged, first = reweighted(planar, samples, notes)
         return AutoFit(theta, evaluations, "planar", noise(channels[0], flagged), channels,
-                       flagged, handedness_from_data=single.gravity_turns)
+                       flagged, handedness_from_data=single.gravity_turns, reference=first,
+                       single=single)
 
     residuals = FieldResiduals(g, m, field_uT, dip_deg)
     theta0, start = classical.start_point(g, m, field_uT, dip_deg)
@@ -82,19 +87,21 @@ def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None 
         refit = fit if weights is None else classical.fit_lm(weighted, fit.theta)
         return refit.theta, refit.evaluations, list(residuals.raw(refit.theta))
 
-    theta, more, channels, flagged = reweighted(full, samples, notes)
+    theta, more, channels, flagged, first = reweighted(full, samples, notes)
     return AutoFit(theta, evaluations + more, "full", noise(channels[0], flagged), channels,
-                   flagged, history)
+                   flagged, history, reference=first)
 
 
 def reweighted(fit: FitFn, samples: SampleSet, notes: list[str], passes: int = 3
-               ) -> tuple[Array, int, list[Array], Mask]:
+               ) -> tuple[Array, int, list[Array], Mask, Array]:
     """Fit, flag disturbed stretches in the residuals, refit without them; repeat until
     the flags settle (a disturbed first fit hides part of the disturbance).
 
-    Returns θ, the evaluations spent, the residual channels at θ and the flags.
+    Returns θ, the evaluations spent, the residual channels at θ, the flags and the first
+    fit's θ (every sample, unweighted).
     """
     theta, evaluations, channels = fit(None)
+    first = theta
     flagged = np.zeros(len(samples), bool)
     for _ in range(passes):
         new = flag_disturbed(channels)
@@ -105,7 +112,7 @@ def reweighted(fit: FitFn, samples: SampleSet, notes: list[str], passes: int = 3
         evaluations += n
     if flagged.any():
         _note_disturbed(samples, flagged, notes)
-    return theta, evaluations, channels, flagged
+    return theta, evaluations, channels, flagged, first
 
 
 def noise(r: Array, flagged: Mask) -> float:

@@ -34,12 +34,21 @@ class Observability:
     condition: float
     unobservable: list[str] = field(default_factory=list)
     rotation_axis: Array | None = None  # sensor-axis unit vector when data are planar
+    # what the result identifies: "full" (all 12 parameters), "heading-plane" (the planar
+    # sub-model on one-axis data: heading in the rotation plane, up to its reference) or
+    # "none"; by default it follows ``identifiable`` (the caller knows the model)
+    identified: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.identified:
+            self.identified = "full" if self.identifiable else "none"
 
     def to_dict(self) -> dict:
         # JSON has no infinity: an exactly singular problem reports condition null.
         condition = self.condition if np.isfinite(self.condition) else None
         return {"identifiable": self.identifiable, "rank": self.rank,
-                "condition": condition, "unobservable": list(self.unobservable)}
+                "condition": condition, "unobservable": list(self.unobservable),
+                "identified": self.identified}
 
 
 def rotation_axis(m: Array, g: Array | None = None) -> Array | None:

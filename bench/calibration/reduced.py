@@ -25,6 +25,7 @@ sensor (det K > 0) is assumed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,8 @@ from bench.calibration.single_axis import RawPlane, SingleAxis, raw_plane
 Array = NDArray[np.float64]
 AXIAL_FIELD_LIMIT = 0.95  # |B·a| ≤ this × F when the axial field is inferred
 AXIAL_GRAVITY_MIN = 0.2  # below this |ĝ·a| the axial field is not inferred from the dip
+# (in-plane points, radius, √weights) → ((s11, s12, s22, c1, c2), evaluations)
+EllipseFit = Callable[[Array, float, Array], tuple[Array, int]]
 
 
 @dataclass
@@ -133,11 +136,12 @@ def _turns_with_gravity(h_e: Array, g_e: Array) -> float:
 
 
 def fit_planar(g: Array, m: Array, single: SingleAxis, field_uT: float, dip_deg: float,
-               weights: Array | None = None) -> PlanarFit:
+               weights: Array | None = None, ellipse: EllipseFit | None = None) -> PlanarFit:
     """Fit the raw ellipse's map onto the heading plane; the result as the full model.
 
     ``weights`` (0 … 1 per sample) take disturbed samples out of the fit (the raw plane
-    is then refitted on the samples kept).
+    is then refitted on the samples kept).  ``ellipse`` solves for the ellipse in the raw
+    plane (default: least squares); the population optimisers pass their own search.
     """
     axis = single.axis
     plane: RawPlane = single.plane
@@ -150,7 +154,7 @@ def fit_planar(g: Array, m: Array, single: SingleAxis, field_uT: float, dip_deg:
 
     U, n = plane.basis, plane.normal
     p = (m - plane.centre) @ U.T
-    q, evaluations = _fit_ellipse(p, radius, sqrt_w)
+    q, evaluations = (ellipse or _fit_ellipse)(p, radius, sqrt_w)
     S = np.array([[q[0], q[1]], [q[1], q[2]]])
     if np.linalg.det(S) < 0:  # the fit may land on an improper S; keep S positive definite
         w_, V_ = np.linalg.eigh(S)

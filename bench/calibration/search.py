@@ -1,0 +1,371 @@
+"""Where the population optimisers search: their coordinates and box (issue 20, item 3).
+
+Two searches (``calibrate(search=…)``, ``magbench calibrate --search``):
+
+* ``paper`` — the paper as printed: eq. 12's box (k1..k9 in ±2, b in ±50 µT) in the plain
+  coordinates θ = (K, b), and ISO's vertical crossover as eq. 17 prints it;
+* ``data`` (the default) — coordinates conditioned by the data, below.
+
+Why SO and ISO stopped 2–9 × above the noise floor where PSO reached it (measured on the
+coupled sensors of ``sim_drivers/coupled.py``):
+
+1. Their update rules are centre-biased.  SO's practice ``x + (1 − 2r)/t·x`` scales x
+   about the origin, its expert step with I = 2, ``x(1 − 2r) + rE``, pulls towards it, and
+   ISO's exploration ``E + V·I·E_prey`` moves along the best member's position vector.
+   Such steps resolve an optimum finely only where it lies near the origin of the
+   coordinates; elsewhere their resolution is the box over t (1/600 of it at the end),
+   10–100 × coarser than the noise allows.  PSO's update is invariant to a shift.
+2. In θ = (K, b) the optimum is a rotation times a stretch: the set that fits the
+   magnitude is a curved valley (the rotations of K) in 9 dimensions, along which only
+   the dot-product penalty (eq. 7) guides, and moves along the axes crawl through it.
+   Whitening alone (the ellipsoid fit's scale and centre, linear coordinates) left SO 3–14 ×
+   and ISO 2–5 × above the floor.
+
+Polar coordinates (SO, ISO): ``K = R(ω)(I + S)W``, ``b = c + W⁻¹β``, with c and
+``W = F·M^½`` the ellipsoid fit's centre and scale (``ellipsoid.py``: the closed-form fit
+only, not its dot-product rotation nor the classical solution).  ω is a rotation vector
+on the cube [−1, 1]³ stretched radially onto the ball of radius π (every proper
+rotation); S (symmetric, 6) and β (3) are what the ellipsoid fit leaves, near 0 on any
+data it fits, which is where centre-biased steps work.  Their box is ``MISFIT_MARGIN`` ×
+the misfit bound: with r the magnitude residuals at the ellipsoid fit, the least-squares
+optimum has no larger ones, so (linearised) ‖Jδ‖ ≤ 2‖r‖ and |δ_j| ≤ 2‖r‖·√[(JᵀJ)⁻¹]_jj.
+On clean data that is about ±0.05 in S and ±2 µT in β; disturbed or poorly covering data
+widen it, up to ±1 and ±F.  Only proper rotations are reached: a left-handed raw triad
+(swapped axes) is not, and the convergence test (``convergence.py``) says so.
+
+Whitened coordinates (PSO): ``K = A·W``, ``b = c + W⁻¹β``, A in ±``K_MARGIN``, β in ±F.
+PSO gains nothing from the centring, and in the polar box (the rotation 20–80 × stiffer
+in box units than the narrowed stretch and offset) its swarm stalled at a bound for 1–2 of
+30 sensors; in the whitened box it reached the floor for all 30.
+
+The planar sub-model (one-axis data, ``reduced.py``) is searched the same way in two
+dimensions: its ellipse ``‖S(p − c)‖ = H`` in the raw plane, S symmetric (3) and c (2).
+``paper``: S in ±2 and the offset's in-plane part in ±50 µT; ``data``: whitened by the
+algebraic conic fit, PSO in ±``K_MARGIN`` and ±H, SO and ISO centred on it in the misfit
+box.  There is no rotation: the heading reference is not identified.
+
+Where the readings determine no ellipsoid, the full model falls back to the plain
+coordinates and the box of ``bounds.py``.  Bound hits are reported in the search's own
+coordinates (the rotation's never: its box holds every rotation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import linalg
+
+from bench.calibration.bounds import HIT_FRACTION, K_MARGIN, ShiftedObjective, search_box
+from bench.calibration.chunks import spans
+from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid
+from bench.calibration.objective import _QUADRIC_INDEX, PaperObjective
+from bench.calibration.optimizers import ISOOptions
+from bench.calibration.params import PARAM_NAMES, paper_bounds
+
+Array = NDArray[np.float64]
+SEARCHES = ("data", "paper")
+MISFIT_MARGIN = 10.0
+STRETCH_CAP, STRETCH_FLOOR = 1.0, 1e-3  # limits of the polar box's S half-width
+OFFSET_FLOOR = 1e-3  # × F: the least half-width of the polar box's β
+PLANAR_SCALE_LIMIT = 2.0  # the paper's bound (eq. 12) applied to the planar S
+PLANAR_OFFSET_LIMIT_UT = 50.0
+CENTRE_BIASED = ("so", "iso")  # the methods searched in centred (polar) coordinates
+# ISO's options per search.  The paper gives no crossover probabilities; in the polar
+# coordinates the vertical crossover (a blend of two normalised dimensions, which there
+# sit near the box centre) helps the last digits: ISO not converged (``convergence.py``)
+# on 13 of 30 sensors' stations with p_vertical 0.5, 5 with 0.8, 6 with 1.0.
+ISO_OPTIONS = {"data": ISOOptions(p_vertical=0.8), "paper": ISOOptions(vertical="paper")}
+_SYM3 = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_SYM2 = ((0, 0), (0, 1), (1, 1))
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """A box ``lb ≤ z ≤ ub`` and the map from z to the model's parameters.
+
+    ``objective(Z)`` is the paper's objective of ``to_model(Z)`` for a population Z
+    (P×D); ``to_model`` returns θ (12) for the full model, the ellipse (s11, s12, s22, c1,
+    c2) for the planar one.  ``names`` label the coordinates whose bounds are reported.
+    """
+
+    objective: Callable[[Array], Array]
+    lb: Array
+    ub: Array
+    to_model: Callable[[Array], Array]
+    names: tuple[str | None, ...]
+    kind: str  # "paper", "spread", "whitened", "polar"
+
+    def hits(self, z: Array) -> list[str]:
+        """Coordinates within ``HIT_FRACTION`` of the box width from a bound."""
+        margin = HIT_FRACTION * (self.ub - self.lb)
+        near = (z - self.lb <= margin) | (self.ub - z <= margin)
+        return [self.names[i] for i in np.flatnonzero(near) if self.names[i] is not None]
+
+
+# --- the full model -------------------------------------------------------------------
+
+def full_space(g: Array, m: Array, field_uT: float, dip_deg: float, method: str,
+               search: str = "data") -> SearchSpace:
+    """The search of ``method`` for the 12-parameter model."""
+    if search == "paper":
+        lb, ub = paper_bounds()
+        objective = PaperObjective(g, m, field_uT, dip_deg)
+        return SearchSpace(objective, lb, ub, _identity, PARAM_NAMES, "paper")
+    try:
+        centre, M = fit_ellipsoid(m)
+        W = field_uT * np.real(linalg.sqrtm(M))
+        if not (np.all(np.isfinite(W)) and np.all(np.isfinite(centre))):
+            raise EllipsoidFitError("not finite")
+    except (EllipsoidFitError, np.linalg.LinAlgError, ValueError):
+        return _spread(g, m, field_uT, dip_deg)
+    white = (m - centre) @ W.T
+    objective = PaperObjective(g, white, field_uT, dip_deg)
+    W_inv = np.linalg.inv(W)
+    if method in CENTRE_BIASED:
+        return _polar(objective, white, centre, W, W_inv, field_uT)
+    return _whitened(objective, centre, W, W_inv, field_uT)
+
+
+def _identity(z: Array) -> Array:
+    return np.array(z, float)
+
+
+def _spread(g: Array, m: Array, field_uT: float, dip_deg: float) -> SearchSpace:
+    box = search_box(m, field_uT)
+    objective = ShiftedObjective(PaperObjective(g, m, field_uT, dip_deg), box.centre)
+    return SearchSpace(objective, box.lb - box.centre, box.ub - box.centre,
+                       lambda z: np.asarray(z, float) + box.centre, PARAM_NAMES, box.source)
+
+
+def _from_white(A: Array, beta: Array, centre: Array, W: Array, W_inv: Array) -> Array:
+    """θ (…×12) of K = A·W, b = c + W⁻¹β for A (…×3×3) and β (…×3)."""
+    K = A @ W
+    b = centre + beta @ W_inv.T
+    return np.concatenate([K.reshape(*K.shape[:-2], 9), b], axis=-1)
+
+
+def _whitened(objective: PaperObjective, centre: Array, W: Array, W_inv: Array,
+              field_uT: float) -> SearchSpace:
+    half = np.array([K_MARGIN] * 9 + [field_uT] * 3)
+
+    def to_model(z: Array) -> Array:
+        z = np.asarray(z, float)
+        return _from_white(z[..., :9].reshape(*z.shape[:-1], 3, 3), z[..., 9:], centre, W,
+                           W_inv)
+
+    names = tuple(f"A{i + 1}{j + 1}" for i in range(3) for j in range(3)) + (
+        "βx", "βy", "βz")
+    return SearchSpace(objective, -half, half, to_model, names, "whitened")
+
+
+class PolarObjective:
+    """The paper's objective on polar coordinates z = (ω, S, β), a population at once.
+
+    With A = R(ω)(I + S) on the whitened readings, ‖A(m' − β)‖² = (m' − β)ᵀP²(m' − β)
+    for P = I + S: the magnitude term needs no rotation, and its ten quadric coefficients
+    are a fixed linear map of (P², P²β, βᵀP²β, 1), folded into the monomials once.  The
+    penalty takes vec A and Aβ against ``PaperObjective``'s moment matrices.  Equal to
+    ``PaperObjective`` of ``to_model(z)`` on the raw readings (a test checks it).
+    """
+
+    def __init__(self, objective: PaperObjective) -> None:
+        o = objective
+        self.field_uT, self.weights, self.chunk, self.n = o.field_uT, o.weights, o.chunk, o.n
+        mapping = np.zeros((14, 10))  # (vec P², P²β, βᵀP²β, 1) → quadric coefficients
+        mapping[_QUADRIC_INDEX, np.arange(6)] = 1.0
+        mapping[9:12, 6:9] = -2.0 * np.eye(3)
+        mapping[12, 9], mapping[13, 9] = 1.0, -o.field_uT**2
+        self._phi_t = np.ascontiguousarray(mapping @ o._phi_t)
+        penalty = np.hstack([o._penalty_root, o._psi_mean[:, None]])
+        penalty[9:] *= -1.0  # d = (vec A, −Aβ): the sign folded into the matrix
+        self._penalty = penalty
+        self._penalty_offset = np.zeros(penalty.shape[1])
+        self._penalty_offset[-1] = o.dot_ref
+        self._penalty_scale = o._penalty_scale if o.penalty_weight else 0.0
+        self.evaluations = 0
+
+    def __call__(self, population: Array) -> Array:
+        z = np.atleast_2d(np.asarray(population, float))
+        n = len(z)
+        self.evaluations += n
+        A, P = polar_parts(z)
+        beta = z[:, 9:]
+        P2 = np.matmul(P, P)
+        feat = np.empty((n, 14))
+        feat[:, :9] = P2.reshape(n, 9)
+        P2b = feat[:, 9:12]
+        np.einsum("pij,pj->pi", P2, beta, out=P2b)
+        feat[:, 12] = np.einsum("pi,pi->p", beta, P2b)
+        feat[:, 13] = 1.0
+        total = np.zeros(n)
+        for sl in spans(self.n, self.chunk):
+            r = feat @ self._phi_t[:, sl]
+            np.abs(r, out=r)
+            total += r @ self.weights[sl]
+        if self._penalty_scale:
+            d = np.empty((n, 12))
+            d[:, :9] = A.reshape(n, 9)
+            np.einsum("pij,pj->pi", A, beta, out=d[:, 9:])
+            e = d @ self._penalty
+            e -= self._penalty_offset
+            total += self._penalty_scale * np.sqrt(np.einsum("pi,pi->p", e, e))
+        return total
+
+
+_SKEW = np.zeros((3, 9))  # k @ _SKEW = vec [k]×
+_SKEW[0, [7, 5]] = 1.0, -1.0
+_SKEW[1, [2, 6]] = 1.0, -1.0
+_SKEW[2, [3, 1]] = 1.0, -1.0
+_SYM6 = np.zeros((6, 9))  # s @ _SYM6 = vec S for s = (Sxx, Syy, Szz, Sxy, Sxz, Syz)
+for _j, (_a, _b) in enumerate(_SYM3):
+    _SYM6[_j, 3 * _a + _b] = _SYM6[_j, 3 * _b + _a] = 1.0
+_EYE9 = np.eye(3).reshape(9)
+
+
+def polar_parts(z: Array) -> tuple[Array, Array]:
+    """(A, P) for polar coordinates z (P×12): P = I + S and A = R(ω)P, with ω the cube
+    [−1, 1]³ stretched radially onto the ball of radius π (|ω| = π‖z‖∞ about z/‖z‖₂) and
+    R by Rodrigues' formula, cos θ·I + sin θ·[k]× + (1 − cos θ)·kkᵀ."""
+    n = len(z)
+    w = z[:, :3]
+    length = np.sqrt(np.einsum("pi,pi->p", w, w))
+    k = w / np.where(length > 0, length, 1.0)[:, None]
+    theta = np.pi * np.abs(w).max(axis=1)
+    cos, sin = np.cos(theta), np.sin(theta)
+    R = np.einsum("pi,pj->pij", k, k).reshape(n, 9)
+    R *= (1.0 - cos)[:, None]
+    R += sin[:, None] * (k @ _SKEW)
+    R += cos[:, None] * _EYE9
+    P = z[:, 3:9] @ _SYM6
+    P += _EYE9
+    P = P.reshape(n, 3, 3)
+    return np.matmul(R.reshape(n, 3, 3), P), P
+
+
+def polar_to_white(z: Array) -> Array:
+    """(P×12) polar coordinates → (P×12) whitened parameters (vec A, β)."""
+    z = np.atleast_2d(z)
+    A, _ = polar_parts(z)
+    return np.concatenate([A.reshape(len(z), 9), z[:, 9:]], axis=1)
+
+
+def symmetric(v: Array, pairs: tuple[tuple[int, int], ...], n: int) -> Array:
+    """Symmetric matrices (…×n×n) from their upper triangle listed as ``pairs``."""
+    S = np.zeros((*v.shape[:-1], n, n))
+    for j, (a, b) in enumerate(pairs):
+        S[..., a, b] = v[..., j]
+        S[..., b, a] = v[..., j]
+    return S
+
+
+def _polar(objective: PaperObjective, white: Array, centre: Array, W: Array, W_inv: Array,
+           field_uT: float) -> SearchSpace:
+    half = misfit_halfwidths(white, field_uT, _SYM3)
+    half = np.concatenate([np.ones(3), half])
+
+    def to_model(z: Array) -> Array:
+        z = np.asarray(z, float)
+        A, _ = polar_parts(np.atleast_2d(z))
+        theta = _from_white(A, np.atleast_2d(z)[:, 9:], centre, W, W_inv)
+        return theta.reshape(z.shape)
+
+    names = (None, None, None, "Sxx", "Syy", "Szz", "Sxy", "Sxz", "Syz", "βx", "βy", "βz")
+    return SearchSpace(PolarObjective(objective), -half, half, to_model, names, "polar")
+
+
+def misfit_halfwidths(white: Array, radius: float, pairs: tuple[tuple[int, int], ...]
+                      ) -> Array:
+    """Half-widths of the box for (S, β) around the closed-form fit, from its misfit.
+
+    ``white``: the readings mapped by the fit (N×d), on a sphere (circle) of ``radius``
+    if it were exact.  r = ‖x‖ − radius; J its Jacobian in (S, β) at 0.  The bound
+    2‖r‖·√[(JᵀJ)⁻¹]_jj times ``MISFIT_MARGIN``, between the floors and caps.
+    """
+    norm = np.linalg.norm(white, axis=1)
+    u = white / np.where(norm > 0, norm, 1.0)[:, None]
+    r = norm - radius
+    d = white.shape[1]
+    J = np.empty((len(white), len(pairs) + d))
+    for j, (a, b) in enumerate(pairs):
+        J[:, j] = u[:, a] * white[:, b] + (u[:, b] * white[:, a] if a != b else 0.0)
+    J[:, len(pairs):] = -u
+    bound = 2.0 * float(np.linalg.norm(r)) * np.sqrt(np.maximum(
+        np.diag(np.linalg.pinv(J.T @ J)), 0.0))
+    half = MISFIT_MARGIN * bound
+    lo = np.array([STRETCH_FLOOR] * len(pairs) + [OFFSET_FLOOR * radius] * d)
+    hi = np.array([STRETCH_CAP] * len(pairs) + [radius] * d)
+    return np.clip(np.nan_to_num(half, nan=np.inf), lo, hi)
+
+
+# --- the planar sub-model -------------------------------------------------------------
+
+class EllipseObjective:
+    """Eq. 4 in the plane: ``f = Σ_k w_k |‖A(p_k − β)‖² − H²|`` for A symmetric, a whole
+    population (P×5: a11, a12, a22, β1, β2) at once, as one product with the N×6
+    monomials of p (the planar analogue of ``PaperObjective``'s magnitude term)."""
+
+    def __init__(self, p: Array, radius: float, weights: Array | None = None) -> None:
+        x, y = np.asarray(p, float).T
+        self._phi_t = np.ascontiguousarray(np.stack([x * x, y * y, 2 * x * y, x, y,
+                                                     np.ones_like(x)]))
+        self.weights = np.ones(len(x)) if weights is None else np.asarray(weights, float)
+        self.radius = float(radius)
+        self.evaluations = 0
+
+    def __call__(self, population: Array) -> Array:
+        pop = np.atleast_2d(np.asarray(population, float))
+        self.evaluations += len(pop)
+        a11, a12, a22, b1, b2 = pop.T
+        # M = A² (A symmetric): ‖A(p − β)‖² = pᵀMp − 2(Mβ)·p + βᵀMβ
+        m11, m12, m22 = a11 * a11 + a12 * a12, a12 * (a11 + a22), a22 * a22 + a12 * a12
+        mb1, mb2 = m11 * b1 + m12 * b2, m12 * b1 + m22 * b2
+        coef = np.stack([m11, m22, m12, -2 * mb1, -2 * mb2,
+                         b1 * mb1 + b2 * mb2 - self.radius**2], axis=1)
+        return np.abs(coef @ self._phi_t) @ self.weights
+
+
+def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
+                 search: str = "data") -> SearchSpace:
+    """The search of ``method`` for the planar ellipse of in-plane points ``p`` (N×2,
+    relative to the raw plane's centre, whose in-plane coordinates are
+    ``plane_origin``)."""
+    if search == "paper":
+        objective = EllipseObjective(p + plane_origin, radius)
+        half = np.array([PLANAR_SCALE_LIMIT] * 3 + [PLANAR_OFFSET_LIMIT_UT] * 2)
+
+        def plain(z: Array) -> Array:
+            z = np.array(z, float)
+            z[..., 3:] -= plane_origin
+            return z
+
+        names = ("S11", "S12", "S22", "bu", "bv")
+        return SearchSpace(objective, -half, half, plain, names, "paper")
+    from bench.calibration.reduced import _conic_start
+
+    q0 = _conic_start(p, radius)
+    S0 = symmetric(q0[:3], _SYM2, 2)
+    white = (p - q0[3:]) @ S0.T
+    objective = EllipseObjective(white, radius)
+    S0_inv = np.linalg.inv(S0)
+    centred = method in CENTRE_BIASED
+
+    def to_model(z: Array) -> Array:
+        z = np.asarray(z, float)
+        A = symmetric(z[:3], _SYM2, 2) + (np.eye(2) if centred else 0.0)
+        G = A @ S0
+        S = np.real(linalg.sqrtm(G.T @ G))
+        c = q0[3:] + S0_inv @ z[3:]
+        return np.array([S[0, 0], S[0, 1], S[1, 1], c[0], c[1]])
+
+    if centred:
+        half = misfit_halfwidths(white, radius, _SYM2)
+        shifted = ShiftedObjective(objective, np.array([1.0, 0.0, 1.0, 0.0, 0.0]))
+        return SearchSpace(shifted, -half, half, to_model,
+                           ("S11", "S12", "S22", "βu", "βv"), "polar")
+    half = np.array([K_MARGIN] * 3 + [radius] * 2)
+    return SearchSpace(objective, -half, half, to_model, ("A11", "A12", "A22", "βu", "βv"),
+                       "whitened")
+

@@ -1,0 +1,324 @@
+"""The paper's optimisers on the bench's own data (issue 20): one model decision for every
+method, a search that reaches the floor, and no silent miss.
+
+Cases: random coupled sensors in four shapes (``sim_drivers/coupled.py``), scored against
+the noise floor of the same data.  The 30-sensor sweeps are ``slow``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import linalg, stats
+
+from bench.app import cli
+from bench.calibration import calibrate, convergence
+from bench.calibration.ellipsoid import fit_ellipsoid
+from bench.calibration.lm import calibrate_lm
+from bench.calibration.objective import PaperObjective
+from bench.calibration.optimizers import ISOOptions, iso
+from bench.calibration.optimizers.base import evaluations_to_reach
+from bench.calibration.params import paper_bounds, unpack
+from bench.calibration.search import (
+    EllipseObjective,
+    full_space,
+    planar_space,
+    polar_parts,
+)
+from bench.calibration.single_axis import detect
+from bench.samples import save_csv
+from sim_drivers.coupled import ONE_AXIS, SHAPES, case, coupled_sensor, score, shape_error
+from sim_drivers.datasets import full_attitude, single_axis_sweep
+
+SENSORS = 30
+OPTIMISERS = ("pso", "so", "iso")
+
+
+def run(data, method, **kw):
+    return calibrate(data.samples, method, field_uT=data.field_uT, dip_deg=data.dip_deg, **kw)
+
+
+def warned(result) -> bool:
+    return any("do not use" in w for w in result.warnings)
+
+
+# --- the generator ------------------------------------------------------------------------
+
+def test_the_coupled_sensors_are_drawn_as_the_issue_says():
+    for sensor in range(20):
+        truth = coupled_sensor(sensor)
+        L = np.linalg.inv(truth.K)
+        assert np.all((np.diag(L) >= 0.8) & (np.diag(L) <= 1.25))
+        assert np.all(np.abs(L[~np.eye(3, dtype=bool)]) <= 0.25)
+        assert np.all(np.abs(truth.b) <= 30.0) and truth.mag_noise_uT == 0.05
+    assert not np.allclose(coupled_sensor(0).K, coupled_sensor(1).K)
+
+
+def test_the_shapes_have_the_issue_s_sizes():
+    sizes = {name: len(case(name, 0).samples) for name in SHAPES}
+    assert sizes == {"sweep": 1200, "spin": 1200, "stations": 38 * 20, "full": 1200}
+    for name in ONE_AXIS:  # one revolution of a one-axis rotation: the planar decision
+        d = case(name, 0)
+        assert detect(d.samples.m, d.samples.g) is not None
+    for name in ("stations", "full"):
+        d = case(name, 0)
+        assert detect(d.samples.m, d.samples.g) is None
+
+
+# --- the search spaces --------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def full():
+    return case("full", 3)
+
+
+@pytest.mark.parametrize("method", OPTIMISERS)
+@pytest.mark.parametrize("search", ["data", "paper"])
+def test_every_search_space_is_the_paper_s_objective(full, method, search):
+    """Whatever the coordinates, the optimisers minimise eq. 4 + eq. 7's penalty of the
+    parameters the coordinates map to."""
+    g, m = full.samples.g, full.samples.m
+    space = full_space(g, m, full.field_uT, full.dip_deg, method, search)
+    z = space.lb + np.random.default_rng(1).random((20, 12)) * (space.ub - space.lb)
+    plain = PaperObjective(g, m, full.field_uT, full.dip_deg)
+    np.testing.assert_allclose(space.objective(z), plain(space.to_model(z)), rtol=1e-10)
+    assert space.kind == ("paper" if search == "paper" else
+                          "whitened" if method == "pso" else "polar")
+
+
+@pytest.mark.parametrize("method", OPTIMISERS)
+@pytest.mark.parametrize("search", ["data", "paper"])
+def test_every_planar_space_is_eq_4_in_the_plane(method, search):
+    d = case("sweep", 2)
+    single = detect(d.samples.m, d.samples.g)
+    U, centre = single.plane.basis, single.plane.centre
+    p = (d.samples.m - centre) @ U.T
+    space = planar_space(p, 40.0, U @ centre, method, search)
+    z = space.lb + np.random.default_rng(2).random((10, 5)) * (space.ub - space.lb)
+    direct = EllipseObjective(p, 40.0)
+    expected = direct(np.vstack([space.to_model(row) for row in z]))
+    np.testing.assert_allclose(space.objective(z), expected, rtol=1e-9)
+
+
+def test_the_polar_rotation_is_proper_and_reaches_half_turns():
+    rng = np.random.default_rng(0)
+    z = np.zeros((6, 12))
+    z[:, :3] = rng.uniform(-1, 1, (6, 3))
+    z[0, :3] = [1.0, 0.0, 0.0]  # a corner of the cube's face: 180° about x
+    A, P = polar_parts(z)
+    np.testing.assert_allclose(P, np.broadcast_to(np.eye(3), P.shape))
+    np.testing.assert_allclose(A @ np.swapaxes(A, 1, 2), np.broadcast_to(np.eye(3), A.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(A), 1.0)
+    np.testing.assert_allclose(A[0], np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", ["stations", "full"])
+def test_the_polar_box_holds_the_classical_optimum(shape):
+    """The box for the stretch and the offset is narrow (the ellipsoid fit's misfit × 10)
+    but holds the least-squares solution, with room to spare."""
+    for sensor in range(5):
+        d = case(shape, sensor)
+        g, m = d.samples.g, d.samples.m
+        space = full_space(g, m, d.field_uT, d.dip_deg, "so")
+        centre, M = fit_ellipsoid(m)
+        W = d.field_uT * np.real(linalg.sqrtm(M))
+        K, b = unpack(calibrate_lm(g, m, d.field_uT, d.dip_deg).theta)
+        A = K @ np.linalg.inv(W)
+        _, s, Vt = np.linalg.svd(A)
+        S = Vt.T @ np.diag(s) @ Vt - np.eye(3)
+        stretch = np.array([S[0, 0], S[1, 1], S[2, 2], S[0, 1], S[0, 2], S[1, 2]])
+        offset = W @ (b - centre)
+        assert np.all(np.abs(stretch) < 0.5 * space.ub[3:9])
+        assert np.all(np.abs(offset) < 0.5 * space.ub[9:])
+
+
+def test_search_paper_is_the_paper_as_printed():
+    """``search="paper"``: eq. 12's box in plain coordinates, ISO with eq. 17 as printed."""
+    d = full_attitude(300, seed=4)
+    res = run(d, "iso", seed=3, iterations=30, search="paper")
+    objective = PaperObjective(d.samples.g, d.samples.m, d.field_uT, d.dip_deg)
+    lb, ub = paper_bounds()
+    direct = iso(objective, lb, ub, iterations=30, seed=3,
+                 options=ISOOptions(vertical="paper"))
+    assert res.history.tolist() == direct.history.tolist()
+
+
+def test_evaluations_to_reach_counts_the_start_and_the_iterations():
+    history = np.array([100.0, 50.0, 12.0, 10.5, 10.0])
+    assert evaluations_to_reach(history, 40 + 5 * 20, startup=40) == 40 + 4 * 20
+    assert evaluations_to_reach(history, 40 + 5 * 20, startup=40, factor=5.0) == 40 + 2 * 20
+
+
+# --- the model decision -------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", [*OPTIMISERS, "lm"])
+def test_every_method_fits_the_planar_model_on_one_axis_data(method):
+    d = case("spin", 4)
+    res = run(d, method, seed=4)
+    assert res.model == "planar" and res.to_json()["model"] == "planar"
+    assert res.observability.identifiable is False
+    assert res.observability.identified == "heading-plane"
+    assert res.to_json()["observability"]["identified"] == "heading-plane"
+    assert not warned(res)
+    assert shape_error(d, res.K, res.b) <= 2.0 * shape_error(d, d.truth.K, d.truth.b)
+
+
+def test_full_attitude_is_identified_in_full():
+    res = run(full_attitude(600, seed=2), "pso", seed=1)
+    assert res.model == "full" and res.observability.identified == "full"
+    assert not warned(res)
+
+
+# --- converged, or it says so -------------------------------------------------------------
+
+def test_the_f_test():
+    verdict = convergence.f_test(110.0, 100.0, residuals=100, params=5)
+    assert verdict.f_ratio == pytest.approx((10.0 / 5) / (100.0 / 95))
+    assert verdict.limit == pytest.approx(stats.f.ppf(0.99, 5, 95))
+    assert verdict.fits
+    assert not convergence.f_test(200.0, 100.0, residuals=100, params=5).fits
+
+
+def test_the_truth_is_within_the_noise_and_a_perturbed_solution_is_not(full):
+    g, m = full.samples.g, full.samples.m
+    reference = calibrate_lm(g, m, full.field_uT, full.dip_deg).theta
+    truth = np.concatenate([full.truth.K.ravel(), full.truth.b])
+    at_truth = convergence.check(g, m, truth, reference, "full", None, full.field_uT,
+                                 full.dip_deg)
+    assert at_truth.fits and at_truth.converged
+    off = truth.copy()
+    off[9] += 0.5  # half a µT of offset: 0.9° of azimuth on the horizontal field
+    verdict = convergence.check(g, m, off, reference, "full", None, full.field_uT,
+                                full.dip_deg)
+    assert not verdict.fits and not verdict.converged
+    assert verdict.objective > verdict.objective_ref
+
+
+@pytest.mark.parametrize(("shape", "method"), [("full", "iso"), ("stations", "so"),
+                                               ("sweep", "pso"), ("spin", "iso")])
+def test_a_search_cut_short_carries_the_warning(shape, method):
+    d = case(shape, 7)
+    res = run(d, method, seed=7, iterations=3)
+    assert warned(res), res.warnings
+    assert res.observability.identifiable is False
+    assert res.observability.identified == "none"
+    assert any(w.startswith("the solution does not fit the data") for w in res.warnings)
+
+
+def test_a_magnet_moved_about_is_no_false_alarm():
+    """With disturbed stretches in the data the least-absolute optimum (eq. 4) and the
+    least-squares one differ by more than the noise: a converged search, no worse than the
+    classical fit on its own objective, carries no warning."""
+    d = single_axis_sweep(1200, seed=3, magnet_moves=4)
+    res = run(d, "iso", seed=3)
+    assert res.model == "planar" and not warned(res), res.warnings
+    assert res.observability.identified == "heading-plane"
+
+
+# --- the command line ---------------------------------------------------------------------
+
+def test_calibrate_search_flag_and_the_identified_line(tmp_path, capsys):
+    d = case("sweep", 5)
+    path = tmp_path / "sweep.csv"
+    save_csv(d.samples, path)
+    out_json = tmp_path / "out.json"
+    ref = ["--field", repr(d.field_uT), "--dip", repr(d.dip_deg)]
+    assert cli.main(["calibrate", str(path), "--method", "lm", *ref, "--json",
+                     str(out_json)]) == 0
+    out = capsys.readouterr().out
+    assert ("heading identified in the rotation plane (sub-model); full model not "
+            "identifiable:") in out
+    doc = json.loads(out_json.read_text())
+    assert doc["model"] == "planar" and doc["observability"]["identified"] == "heading-plane"
+    assert doc["observability"]["identifiable"] is False
+    rc = cli.main(["calibrate", str(path), "--method", "iso", *ref, "--search", "paper",
+                   "--iterations", "5", "--seed", "1", "--json", str(out_json)])
+    assert rc == 0
+    doc = json.loads(out_json.read_text())
+    assert doc["model"] == "planar" and doc["observability"]["identified"] == "none"
+    assert any("do not use" in w for w in doc["warnings"])
+
+
+# --- 30 sensors × 4 shapes × 3 methods (slow) ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def scores_data():
+    return [score(shape, s, m, "data") for shape in SHAPES for m in OPTIMISERS
+            for s in range(SENSORS)]
+
+
+@pytest.fixture(scope="module")
+def scores_paper():
+    return [score(shape, s, m, "paper") for shape in SHAPES for m in OPTIMISERS
+            for s in range(SENSORS)]
+
+
+@pytest.mark.slow
+def test_every_one_axis_case_is_within_twice_the_floor(scores_data):
+    worst = max((r for r in scores_data if r.shape in ONE_AXIS), key=lambda r: r.ratio)
+    assert worst.ratio <= 2.0, worst
+    assert all(r.model == "planar" for r in scores_data if r.shape in ONE_AXIS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape", ["stations", "full"])
+@pytest.mark.parametrize("method", OPTIMISERS)
+def test_stations_and_full_attitude_reach_the_floor(scores_data, shape, method):
+    rows = [r for r in scores_data if r.shape == shape and r.method == method]
+    assert len(rows) == SENSORS
+    within = sum(r.ratio <= 1.5 for r in rows)
+    assert within >= 27, sorted(round(r.ratio, 2) for r in rows)
+
+
+@pytest.mark.slow
+def test_no_silent_miss_in_the_data_search(scores_data):
+    assert [r for r in scores_data if r.silent_miss] == []
+
+
+@pytest.mark.slow
+def test_no_silent_miss_in_the_paper_search(scores_paper):
+    assert [r for r in scores_paper if r.silent_miss] == []
+    # the paper's search does miss (that is what the warning is for)
+    assert any(r.warned for r in scores_paper)
+
+
+@pytest.mark.slow
+def test_lm_on_one_axis_data_fits_the_planar_model_at_the_floor():
+    for shape in ONE_AXIS:
+        for sensor in range(SENSORS):
+            r = score(shape, sensor, "lm")
+            assert r.model == "planar" and r.identified == "heading-plane"
+            assert r.ratio <= 2.0, r
+
+
+@pytest.mark.slow
+def test_the_demo_comparison_every_method_within_twice_lm_or_warned(tmp_path):
+    """The demo's azimuth sweep (its default parameters: three revolutions with a magnet
+    about, every method) on the lock-step bench: each method's heading against the
+    encoder is within 2 × lm's, or the result is warned."""
+    from bench.app.demo import METHODS, _sweep_results
+    from bench.app.runner import execute_on
+    from bench.app.session import open_bench, sim_operator
+    from bench.config import BenchConfig, StoreConfig
+    from bench.store import Store
+    from procedures import get_procedure
+
+    config = BenchConfig(store=StoreConfig(path=str(tmp_path / "store.sqlite")))
+    procedure = get_procedure("azimuth-sweep")
+    params = procedure.resolve([])  # the demo's plan: the defaults
+    assert tuple(params["methods"]) == METHODS
+    with Store.open(config.store.path) as store, open_bench(config, sim=True,
+                                                           lockstep=True) as bench:
+        summary = execute_on(bench, procedure, params, store, config.reference_field(),
+                             sim_operator(bench.sim), "test", lambda m, f: None)
+        stored = _sweep_results(store, [("azimuth-sweep", summary)])
+    results = summary.results
+    lm = results["lm"]["heading_vs_encoder_rms_deg"]
+    for method in METHODS:
+        heading = results[method]["heading_vs_encoder_rms_deg"]
+        assert heading <= 2.0 * lm or stored[method].warnings, (method, heading, lm)
+        assert results[method]["model"] == "planar"
+
