@@ -85,30 +85,46 @@ class PaperObjective:
 
     def _magnitude_term(self, K: Array, Kb: Array) -> Array:
         # ‖Km − Kb‖² − F² = mᵀ(KᵀK)m − 2(KᵀKb)·m + ‖Kb‖² − F²
-        A = np.matmul(K.transpose(0, 2, 1), K)
+        Kt = K.transpose(0, 2, 1)
         coef = np.empty((len(K), 10))
-        coef[:, :6] = A.reshape(-1, 9)[:, _QUADRIC_INDEX]
-        coef[:, 6:9] = -2.0 * np.matmul(K.transpose(0, 2, 1), Kb[:, :, None])[:, :, 0]
-        coef[:, 9] = (Kb * Kb).sum(axis=1) - self.field_uT**2
+        coef[:, :6] = np.matmul(Kt, K).reshape(-1, 9).take(_QUADRIC_INDEX, axis=1)
+        coef[:, 6:9] = np.matmul(Kt, Kb[:, :, None])[:, :, 0]
+        coef[:, 6:9] *= -2.0
+        coef[:, 9] = np.add.reduce(Kb * Kb, axis=1)
+        coef[:, 9] -= self.field_uT**2
         # Σ_k w_k |c·Φ_k|, a cache-sized block of samples at a time (``chunks.py``): the
         # (population × samples) product never exists whole.
         total = np.zeros(len(coef))
-        block = np.empty((len(coef), self.chunk))
         for sl in spans(self.n, self.chunk):
-            r = block[:, : sl.stop - sl.start]
+            r = self._block(len(coef), sl.stop - sl.start)
             np.matmul(coef, self._phi_t[:, sl], out=r)
             np.abs(r, out=r)
             total += r @ self.weights[sl]
         return total
+
+    def _block(self, rows: int, width: int) -> Array:
+        """A contiguous rows × width buffer, kept between calls: a strided one (a view of
+        a wider buffer) sends the product down numpy's slow path (1.7× the time)."""
+        blocks = self.__dict__.setdefault("_blocks", {})
+        block = blocks.get((rows, width))
+        if block is None:
+            block = blocks[(rows, width)] = np.empty((rows, width))
+        return block
 
     def _penalty_term(self, pop: Array, Kb: Array) -> Array:
         d = np.empty((len(pop), 12))
         d[:, :9] = pop[:, :9]
         d[:, 9:] = -Kb
         spread = d @ self._penalty_root
-        offset = d @ self._psi_mean - self.dot_ref
-        mean_sq = (spread * spread).sum(axis=1) + offset * offset
-        return self._penalty_scale * np.sqrt(mean_sq)
+        offset = d @ self._psi_mean
+        offset -= self.dot_ref
+        spread *= spread
+        mean_sq = np.add.reduce(spread, axis=1)
+        offset *= offset
+        mean_sq += offset
+        np.sqrt(mean_sq, out=mean_sq)
+        mean_sq *= self._penalty_scale
+        return mean_sq
 
     def plain(self, population: ArrayLike) -> Array:
         """The same objective computed the direct way, from B = K(m − b) for every sample.

@@ -185,6 +185,7 @@ class PolarObjective:
         self._penalty_offset = np.zeros(penalty.shape[1])
         self._penalty_offset[-1] = o.dot_ref
         self._penalty_scale = o._penalty_scale if o.penalty_weight else 0.0
+        self._blocks: dict[tuple[int, int], Array] = {}
         self.evaluations = 0
 
     def __call__(self, population: Array) -> Array:
@@ -202,7 +203,8 @@ class PolarObjective:
         feat[:, 13] = 1.0
         total = np.zeros(n)
         for sl in spans(self.n, self.chunk):
-            r = feat @ self._phi_t[:, sl]
+            r = self._block(n, sl.stop - sl.start)
+            np.matmul(feat, self._phi_t[:, sl], out=r)
             np.abs(r, out=r)
             total += r @ self.weights[sl]
         if self._penalty_scale:
@@ -214,6 +216,13 @@ class PolarObjective:
             total += self._penalty_scale * np.sqrt(np.einsum("pi,pi->p", e, e))
         return total
 
+    def _block(self, rows: int, width: int) -> Array:
+        """A contiguous buffer for a block of the product, kept between calls."""
+        block = self._blocks.get((rows, width))
+        if block is None:
+            block = self._blocks[(rows, width)] = np.empty((rows, width))
+        return block
+
 
 _SKEW = np.zeros((3, 9))  # k @ _SKEW = vec [k]×
 _SKEW[0, [7, 5]] = 1.0, -1.0
@@ -223,6 +232,7 @@ _SYM6 = np.zeros((6, 9))  # s @ _SYM6 = vec S for s = (Sxx, Syy, Szz, Sxy, Sxz, 
 for _j, (_a, _b) in enumerate(_SYM3):
     _SYM6[_j, 3 * _a + _b] = _SYM6[_j, 3 * _b + _a] = 1.0
 _EYE9 = np.eye(3).reshape(9)
+_TINY = np.finfo(float).tiny
 
 
 def polar_parts(z: Array) -> tuple[Array, Array]:
@@ -232,10 +242,11 @@ def polar_parts(z: Array) -> tuple[Array, Array]:
     n = len(z)
     w = z[:, :3]
     length = np.sqrt(np.einsum("pi,pi->p", w, w))
-    k = w / np.where(length > 0, length, 1.0)[:, None]
-    theta = np.pi * np.abs(w).max(axis=1)
+    np.maximum(length, _TINY, out=length)  # w = 0 (no rotation): k = 0
+    k = w / length[:, None]
+    theta = np.pi * np.maximum.reduce(np.abs(w), axis=1)
     cos, sin = np.cos(theta), np.sin(theta)
-    R = np.einsum("pi,pj->pij", k, k).reshape(n, 9)
+    R = (k[:, :, None] * k[:, None, :]).reshape(n, 9)
     R *= (1.0 - cos)[:, None]
     R += sin[:, None] * (k @ _SKEW)
     R += cos[:, None] * _EYE9

@@ -38,10 +38,15 @@ def expert_indices(fitness: Array, uniform: Array) -> Array:
 
 
 def experts_and_best(fitness: Array, uniform: Array) -> tuple[Array, int]:
-    """``expert_indices`` and the index of the best member, from one sort."""
-    order = np.argsort(fitness, kind="stable")
-    better_count = np.searchsorted(fitness[order], fitness, side="left")
-    return order[(uniform * np.maximum(better_count, 1)).astype(int)], int(order[0])
+    """``expert_indices`` and the index of the best member, from one sort.
+
+    Written with array methods and ``take`` (not ``np.argsort``, ``np.searchsorted`` and
+    fancy indexing): on 20 members their dispatch was most of the time.
+    """
+    order = fitness.argsort(kind="stable")
+    better_count = fitness.take(order).searchsorted(fitness, side="left")
+    np.maximum(better_count, 1, out=better_count)
+    return order.take((uniform * better_count).astype(int)), int(order[0])
 
 
 def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Array) -> Array:
@@ -51,7 +56,8 @@ def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Arra
     """
     local = x + (1.0 - 2.0 * r) / t * x
     wide = x + (lb + r * (ub - lb)) / t
-    return np.where(branch[:, None], local, wide)
+    np.copyto(wide, local, where=branch[:, None])
+    return wide
 
 
 def clip_(x: Array, lb: Array, ub: Array) -> Array:

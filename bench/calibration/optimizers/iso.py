@@ -138,9 +138,15 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
     T, dim = iterations, len(lb)
     u = rng.random((T, n, 12))
     t = np.arange(1, T + 1, dtype=float)[:, None, None]
-    eps1 = rng.random((T, n, dim))
-    c1 = 2.0 * rng.random((T, n, dim)) - 1.0
+    gain = rng.random((T, n, dim))  # ε1, then ε1 + c1
+    c1 = rng.random((T, n, dim))
+    c1 *= 2.0
+    c1 -= 1.0
+    gain += c1
+    del c1
     crossing = (u[:, :, 5] < options.p_horizontal)[:, :, None]
+    if not crossing.all():
+        np.copyto(gain, 1.0, where=~crossing)
     r = rng.random((T, n, dim))
     local = (u[:, :, 7] < 0.5)[:, :, None]
     m_dim = (u[:, :, 8] * dim).astype(int)
@@ -157,7 +163,7 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
         signed_r=np.where(u[:, :, 2] < 0.5, -1.0, 1.0) * u[:, :, 1] / (4.0 * np.pi),
         expert_u=u[:, :, 3],
         partner=(np.arange(n) + 1 + (u[:, :, 4] * (n - 1)).astype(int)) % n,
-        horizontal_gain=np.where(crossing, eps1 + c1, 1.0),
+        horizontal_gain=gain,
         flat_m=rows + m_dim,
         flat_n=rows + n_dim,
         coef_m=coef_m,
@@ -165,10 +171,22 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
         shift=-coef_m * lb[m_dim] - coef_n * lb[n_dim],
         lb_m=lb[m_dim],
         span_m=span[m_dim],
-        # x + (1 − 2r)/t·x  or  x + (lb + r(ub − lb))/t
-        practice_scale=np.where(local, 1.0 + (1.0 - 2.0 * r) / t, 1.0),
-        practice_shift=np.where(local, 0.0, (lb + r * (ub - lb)) / t),
+        **_practice(r, t, lb, ub, local),
     )
+
+
+def _practice(r: Array, t: Array, lb: Array, ub: Array, local: Array) -> dict[str, Array]:
+    """Eq. 9 as x·scale + shift: ``x + (1 − 2r)/t·x`` (local) or ``x + (lb + r(ub − lb))/t``,
+    computed in place on the T×N×D draws."""
+    scale = 1.0 - 2.0 * r
+    scale /= t
+    scale += 1.0
+    np.copyto(scale, 1.0, where=~local)
+    shift = r * (ub - lb)
+    shift += lb
+    shift /= t
+    np.copyto(shift, 0.0, where=local)
+    return {"practice_scale": scale, "practice_shift": shift}
 
 
 def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
@@ -190,27 +208,38 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     for k in range(iterations):
         # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
         # random strictly better members, E_prey the best.
+        # (A loop of a few dozen operations on 20 × 12 arrays: ``take`` rather than fancy
+        # indexing, ufuncs and in-place updates rather than numpy's Python-level wrappers.)
         experts, best = experts_and_best(fx, draws.expert_u[k])
-        dz = x[successor] - x
+        dz = x.take(successor, axis=0)
+        dz -= x
+        dz *= dz
         dp = x[best] - x
-        dist_sq = np.maximum((dp * dp) @ norm_sq, options.distance_floor)
-        intensity = draws.signed_r[k] * ((dz * dz) @ norm_sq) / dist_sq
+        dp *= dp
+        dist_sq = np.maximum(dp @ norm_sq, options.distance_floor)
+        intensity = draws.signed_r[k] * (dz @ norm_sq)
+        intensity /= dist_sq
         np.minimum(intensity, cap, out=intensity)
         np.maximum(intensity, -cap, out=intensity)
-        cand = x[experts] + intensity[:, None] * x[best]
+        cand = x.take(experts, axis=0)
+        cand += intensity[:, None] * x[best]
         # (c) skill crossover: horizontal with a random other member (eq. 16) ...
-        partner = x[draws.partner[k]]
-        cand = partner + draws.horizontal_gain[k] * (cand - partner)
+        partner = x.take(draws.partner[k], axis=0)
+        cand -= partner
+        cand *= draws.horizontal_gain[k]
+        cand += partner
         # ... and vertical between two dimensions of the same member (eq. 17).
         _vertical_crossover(cand, draws, k)
         # Members with r ≤ 0.5 practise instead (eq. 9).
-        practice = x * draws.practice_scale[k] + draws.practice_shift[k]
-        cand = clip_(np.where(draws.explore[k], cand, practice), lb, ub)
+        practice = x * draws.practice_scale[k]
+        practice += draws.practice_shift[k]
+        np.copyto(practice, cand, where=draws.explore[k])
+        cand = clip_(practice, lb, ub)
         fc = objective(cand)
         np.copyto(x, cand, where=(fc < fx)[:, None])  # greedy: keep the better of the two
         np.minimum(fx, fc, out=fx)
         evaluations += n
-        history[k] = fx.min()
+        history[k] = np.minimum.reduce(fx)
         if callback is not None and ((k + 1) % every == 0 or k + 1 == iterations):
             callback(k + 1, iterations)
     best = int(np.argmin(fx))

@@ -50,15 +50,20 @@ def pso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         w = options.w_start + (options.w_end - options.w_start) * t / max(iterations - 1, 1)
         r = rng.random((2, population, dim))
         v *= w
-        v += options.c1 * r[0] * (pbest - x) + options.c2 * r[1] * (pbest[g] - x)
+        cognitive = options.c1 * r[0]
+        cognitive *= pbest - x
+        social = options.c2 * r[1]
+        social *= pbest[g] - x
+        cognitive += social
+        v += cognitive
         clip_(v, -vmax, vmax)
         x += v
         clip_(x, lb, ub)
         fx = objective(x)
         improved = fx < pbest_f
-        pbest[improved] = x[improved]
-        pbest_f[improved] = fx[improved]
-        g = int(np.argmin(pbest_f))
+        np.copyto(pbest, x, where=improved[:, None])
+        np.copyto(pbest_f, fx, where=improved)
+        g = int(pbest_f.argmin())
         history[t] = pbest_f[g]
         if callback is not None and ((t + 1) % every == 0 or t + 1 == iterations):
             callback(t + 1, iterations)

@@ -48,23 +48,33 @@ def learn_from_experts(x: Array, fx: Array, rng: np.random.Generator,
                        intensity: str = "linked") -> Array:
     """SO phase 1 candidates for the whole population (``intensity``: how I is drawn)."""
     n, dim = x.shape
-    experts = x[expert_indices(fx, rng.random(n))]
+    experts = x.take(expert_indices(fx, rng.random(n)), axis=0)
     scalar_r = rng.random(n) < 0.5
-    r = np.where(scalar_r[:, None], rng.random((n, 1)), rng.random((n, dim)))
+    member_r = rng.random((n, 1))
+    r = rng.random((n, dim))
+    np.copyto(r, member_r, where=scalar_r[:, None])
     per_dim = rng.integers(1, 3, size=(n, dim))
     per_member = rng.integers(1, 3, size=(n, 1))
     if intensity not in INTENSITY:
         raise ValueError(f"intensity must be one of {INTENSITY}")
     one = scalar_r[:, None] if intensity == "linked" else intensity == "member"
-    factor = np.where(one, per_member, per_dim)
-    return x + r * (experts - factor * x)
+    if one is True:
+        factor = np.broadcast_to(per_member, per_dim.shape)
+    else:
+        factor = per_dim
+        if one is not False:
+            np.copyto(factor, per_member, where=one)
+    experts -= factor * x
+    experts *= r
+    experts += x
+    return experts
 
 
 def accept(x: Array, fx: Array, cand: Array, fc: Array) -> None:
     """Greedy selection, in place: a member moves only if its candidate is better."""
     better = fc < fx
-    x[better] = cand[better]
-    fx[better] = fc[better]
+    np.copyto(x, cand, where=better[:, None])
+    np.copyto(fx, fc, where=better)
 
 
 def so(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
