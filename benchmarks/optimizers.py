@@ -45,6 +45,7 @@ from bench.calibration.evaluation import (  # noqa: E402
 from bench.calibration.objective import PaperObjective  # noqa: E402
 from bench.calibration.optimizers import OPTIMIZERS  # noqa: E402
 from bench.calibration.params import apply, paper_bounds, unpack  # noqa: E402
+from bench.calibration.search import ISO_OPTIONS, SEARCHES, full_space  # noqa: E402
 from bench.samples import save_csv  # noqa: E402
 from reports.comparison import (  # noqa: E402
     ComparisonRow,
@@ -223,6 +224,71 @@ def at_scale(n: int, population: int, iterations: int) -> list[tuple[str, float,
     return checks
 
 
+# --- speed at the paper's size (issue 20, item 6) -------------------------------------------
+
+def paper_size_speed(population: int, iterations: int, repeats: int = 7
+                     ) -> tuple[list[tuple[str, float, str, float]], list[tuple[str, float]]]:
+    """Each optimiser at the paper's size (``population`` × ``iterations``, 1200
+    full-attitude samples) in its ``--search data`` coordinates and in the paper's: the
+    search's own wall time (best of ``repeats``), one population evaluation, and the
+    arithmetic it cannot avoid, measured in the same run: the P × 10 by 10 × 1200 product,
+    abs and sum, and the P × 12 by 12 × 12 penalty product."""
+    data = full_attitude(1200, seed=0)
+    g, m, F, dip = data.samples.g, data.samples.m, data.field_uT, data.dip_deg
+    arithmetic = _arithmetic(PaperObjective(g, m, F, dip), population, repeats)
+    print(f"\nat the paper's size ({population} × {iterations}, 1200 samples; best of "
+          f"{repeats}): arithmetic of one evaluation {1e6 * arithmetic:.1f} µs")
+    checks, info = [], []
+    for method in ("iso", "pso", "so"):
+        for search in SEARCHES:
+            space = full_space(g, m, F, dip, method, search)
+            options = {"options": ISO_OPTIONS[search]} if method == "iso" else {}
+            run_s = _best(lambda space=space, options=options, method=method: OPTIMIZERS[
+                method](space.objective, space.lb, space.ub, population=population,
+                        iterations=iterations, seed=0, **options), repeats)
+            pop = space.lb + np.random.default_rng(0).random((population, 12)) * (
+                space.ub - space.lb)
+            eval_s = _best(lambda space=space, pop=pop: [space.objective(pop)
+                                                         for _ in range(100)], repeats) / 100
+            print(f"  {method:4} --search {search:5} ({space.kind:8}): {1e3 * run_s:6.1f} ms, "
+                  f"evaluation {1e6 * eval_s:6.1f} µs = {eval_s / arithmetic:.2f} × the "
+                  "arithmetic")
+            key = f"{method}_{search}_{population}x{iterations}_1200"
+            if method == "iso" and search == "data":
+                checks += [(f"{key}_ms", 1e3 * run_s, "<=", 40.0),
+                           (f"{method}_{search}_eval_vs_arithmetic", eval_s / arithmetic,
+                            "<=", 3.0)]
+            else:
+                info += [(f"{key} ms", 1e3 * run_s),
+                         (f"{method} {search} evaluation / arithmetic", eval_s / arithmetic)]
+    return checks, info
+
+
+def _best(fn, repeats: int) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def _arithmetic(objective: PaperObjective, population: int, repeats: int) -> float:
+    coef = np.random.default_rng(0).normal(size=(population, 10))
+    d = np.random.default_rng(1).normal(size=(population, 12))
+    block = np.empty((population, objective.n))
+    root, w = objective._penalty_root, objective.weights
+
+    def hundred() -> None:
+        for _ in range(100):
+            np.matmul(coef, objective._phi_t, out=block)
+            np.abs(block, out=block)
+            block @ w
+            d @ root
+
+    return _best(hundred, repeats) / 100
+
+
 def evaluation_floor(objective: PaperObjective, population: int, repeats: int = 20) -> float:
     """Seconds for the least a population evaluation must do: one (P × 10) @ (10 × chunk)
     product per cache-sized chunk of the quadric monomials, then abs and sum (best of
@@ -313,6 +379,9 @@ def main() -> int:
                      angle_error(datasets(0)[name], np.eye(3), np.zeros(3))))
     if not args.no_paper:
         paper_comparison(args.seeds, args.population, args.iterations)
+    more_checks, more_info = paper_size_speed(args.population, args.iterations)
+    checks += more_checks
+    info += more_info
     if args.large:
         checks += at_scale(args.large, args.population, args.iterations)
     print("\ntargets")

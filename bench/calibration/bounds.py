@@ -1,4 +1,7 @@
-"""The search box of the population optimisers, derived from the data (issue 9, item 4).
+"""The search box of the population optimisers in plain coordinates θ = (K, b), derived
+from the data (issue 9, item 4).  ``--search data`` now searches conditioned coordinates
+(``search.py``) and falls back to this box where the readings determine no ellipsoid;
+``auto``'s ISO fallback searches it too.
 
 The paper's box (eq. 12: k1..k9 in ±2, b in ±50 µT) pins b at the bound for any sensor
 whose offset exceeds 50 µT — about 10° of azimuth error, silently.  The data say where

@@ -94,12 +94,13 @@ class PaperObjective:
         coef[:, 9] -= self.field_uT**2
         # Σ_k w_k |c·Φ_k|, a cache-sized block of samples at a time (``chunks.py``): the
         # (population × samples) product never exists whole.
-        total = np.zeros(len(coef))
+        total = None
         for sl in spans(self.n, self.chunk):
             r = self._block(len(coef), sl.stop - sl.start)
             np.matmul(coef, self._phi_t[:, sl], out=r)
             np.abs(r, out=r)
-            total += r @ self.weights[sl]
+            part = r @ self.weights[sl]
+            total = part if total is None else total + part
         return total
 
     def _block(self, rows: int, width: int) -> Array:

@@ -186,35 +186,46 @@ class PolarObjective:
         self._penalty_offset[-1] = o.dot_ref
         self._penalty_scale = o._penalty_scale if o.penalty_weight else 0.0
         self._blocks: dict[tuple[int, int], Array] = {}
+        self._feature_buffers: dict[int, tuple[Array, Array]] = {}
         self.evaluations = 0
 
     def __call__(self, population: Array) -> Array:
-        z = np.atleast_2d(np.asarray(population, float))
+        z = np.asarray(population, float)
+        if z.ndim == 1:
+            z = z[None, :]
         n = len(z)
         self.evaluations += n
         A, P = polar_parts(z)
         beta = z[:, 9:]
         P2 = np.matmul(P, P)
-        feat = np.empty((n, 14))
+        feat, d = self._buffers(n)
         feat[:, :9] = P2.reshape(n, 9)
         P2b = feat[:, 9:12]
         np.einsum("pij,pj->pi", P2, beta, out=P2b)
         feat[:, 12] = np.einsum("pi,pi->p", beta, P2b)
-        feat[:, 13] = 1.0
-        total = np.zeros(n)
+        total = None
         for sl in spans(self.n, self.chunk):
             r = self._block(n, sl.stop - sl.start)
             np.matmul(feat, self._phi_t[:, sl], out=r)
             np.abs(r, out=r)
-            total += r @ self.weights[sl]
+            part = r @ self.weights[sl]
+            total = part if total is None else total + part
         if self._penalty_scale:
-            d = np.empty((n, 12))
             d[:, :9] = A.reshape(n, 9)
             np.einsum("pij,pj->pi", A, beta, out=d[:, 9:])
             e = d @ self._penalty
             e -= self._penalty_offset
             total += self._penalty_scale * np.sqrt(np.einsum("pi,pi->p", e, e))
         return total
+
+    def _buffers(self, rows: int) -> tuple[Array, Array]:
+        """The features (their last column 1) and the penalty's d, kept between calls."""
+        buffers = self._feature_buffers.get(rows)
+        if buffers is None:
+            buffers = self._feature_buffers[rows] = (np.empty((rows, 14)),
+                                                     np.empty((rows, 12)))
+            buffers[0][:, 13] = 1.0
+        return buffers
 
     def _block(self, rows: int, width: int) -> Array:
         """A contiguous buffer for a block of the product, kept between calls."""
