@@ -16,11 +16,12 @@ from scipy import linalg, stats
 from bench.app import cli
 from bench.calibration import calibrate, convergence
 from bench.calibration.ellipsoid import fit_ellipsoid
+from bench.calibration.evaluation import plane_heading_error_deg
 from bench.calibration.lm import calibrate_lm
 from bench.calibration.objective import PaperObjective
 from bench.calibration.optimizers import ISOOptions, iso
 from bench.calibration.optimizers.base import evaluations_to_reach
-from bench.calibration.params import paper_bounds, unpack
+from bench.calibration.params import apply, paper_bounds, unpack
 from bench.calibration.search import (
     EllipseObjective,
     full_space,
@@ -164,6 +165,22 @@ def test_every_method_fits_the_planar_model_on_one_axis_data(method):
     assert res.to_json()["observability"]["identified"] == "heading-plane"
     assert not warned(res)
     assert shape_error(d, res.K, res.b) <= 2.0 * shape_error(d, d.truth.K, d.truth.b)
+
+
+def test_robust_lm_on_one_axis_data_fits_the_planar_model_robustly():
+    """``--robust`` on a sweep with a magnet moved about: the planar ellipse with the
+    robust loss, at least as close to the truth on the undisturbed samples as least
+    squares."""
+    d = single_axis_sweep(1200, seed=6, magnet_moves=4)
+    plain, robust = run(d, "lm"), run(d, "lm", robust_loss="soft_l1")
+    assert robust.model == "planar" and robust.observability.identified == "heading-plane"
+    keep = ~d.disturbed
+    errors = []
+    for res in (plain, robust):
+        B = apply(res.K, res.b, d.samples.m)[keep]
+        err = plane_heading_error_deg(d.B_true[keep], B, d.rotation_axis)
+        errors.append(float(np.std(err)))
+    assert errors[1] <= errors[0]
 
 
 def test_full_attitude_is_identified_in_full():

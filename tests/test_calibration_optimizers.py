@@ -335,3 +335,22 @@ def test_iso_on_the_paper_objective_improves_on_its_start(small_calibration):
     res = iso(objective, lb, ub, population=10, iterations=30, seed=0)
     assert res.history[-1] < res.history[0]
     assert np.all(res.x >= lb) and np.all(res.x <= ub)
+
+
+@pytest.mark.parametrize("intensity", ["linked", "member", "dimension"])
+def test_learning_from_experts_is_the_published_step(intensity):
+    """x' = x + r ⊙ (E − I ⊙ x), with the draws in their documented order (the step is
+    written in place for speed; this is the formula it must equal)."""
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(9, 5))
+    fx = rng.normal(size=9)
+    got = learn_from_experts(x.copy(), fx, np.random.default_rng(11), intensity)
+    again = np.random.default_rng(11)
+    experts = x[expert_indices(fx, again.random(9))]
+    scalar = again.random(9) < 0.5
+    member_r, dim_r = again.random((9, 1)), again.random((9, 5))
+    per_dim, per_member = again.integers(1, 3, (9, 5)), again.integers(1, 3, (9, 1))
+    r = np.where(scalar[:, None], member_r, dim_r)
+    one = {"linked": scalar[:, None], "member": True, "dimension": False}[intensity]
+    factor = np.where(one, per_member, per_dim)
+    np.testing.assert_array_equal(got, x + r * (experts - factor * x))

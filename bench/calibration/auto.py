@@ -42,9 +42,6 @@ class AutoFit:
     disturbed: Mask  # samples left out as disturbed stretches
     history: Array | None = None
     handedness_from_data: bool = True  # planar model: did the data fix the in-plane mirror?
-    # the classical fit of the same model on every sample kept (no re-weighting): what the
-    # other methods' results are judged against (``convergence.py``)
-    reference: Array | None = None
     single: SingleAxis | None = None  # the one-axis rotation, for the planar model
 
 
@@ -60,10 +57,9 @@ def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None 
             fit = fit_planar(g, m, single, field_uT, dip_deg, weights=weights)
             return fit.theta, fit.evaluations, [fit.residual, fit.off_plane]
 
-        theta, evaluations, channels, flagged, first = reweighted(planar, samples, notes)
+        theta, evaluations, channels, flagged = reweighted(planar, samples, notes)
         return AutoFit(theta, evaluations, "planar", noise(channels[0], flagged), channels,
-                       flagged, handedness_from_data=single.gravity_turns, reference=first,
-                       single=single)
+                       flagged, handedness_from_data=single.gravity_turns, single=single)
 
     residuals = FieldResiduals(g, m, field_uT, dip_deg)
     theta0, start = classical.start_point(g, m, field_uT, dip_deg)
@@ -87,21 +83,19 @@ def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None 
         refit = fit if weights is None else classical.fit_lm(weighted, fit.theta)
         return refit.theta, refit.evaluations, list(residuals.raw(refit.theta))
 
-    theta, more, channels, flagged, first = reweighted(full, samples, notes)
+    theta, more, channels, flagged = reweighted(full, samples, notes)
     return AutoFit(theta, evaluations + more, "full", noise(channels[0], flagged), channels,
-                   flagged, history, reference=first)
+                   flagged, history)
 
 
 def reweighted(fit: FitFn, samples: SampleSet, notes: list[str], passes: int = 3
-               ) -> tuple[Array, int, list[Array], Mask, Array]:
+               ) -> tuple[Array, int, list[Array], Mask]:
     """Fit, flag disturbed stretches in the residuals, refit without them; repeat until
     the flags settle (a disturbed first fit hides part of the disturbance).
 
-    Returns θ, the evaluations spent, the residual channels at θ, the flags and the first
-    fit's θ (every sample, unweighted).
+    Returns θ, the evaluations spent, the residual channels at θ and the flags.
     """
     theta, evaluations, channels = fit(None)
-    first = theta
     flagged = np.zeros(len(samples), bool)
     for _ in range(passes):
         new = flag_disturbed(channels)
@@ -112,7 +106,7 @@ def reweighted(fit: FitFn, samples: SampleSet, notes: list[str], passes: int = 3
         evaluations += n
     if flagged.any():
         _note_disturbed(samples, flagged, notes)
-    return theta, evaluations, channels, flagged, first
+    return theta, evaluations, channels, flagged
 
 
 def noise(r: Array, flagged: Mask) -> float:
