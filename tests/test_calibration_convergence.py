@@ -339,3 +339,15 @@ def test_the_demo_comparison_every_method_within_twice_lm_or_warned(tmp_path):
         assert heading <= 2.0 * lm or stored[method].warnings, (method, heading, lm)
         assert results[method]["model"] == "planar"
 
+
+
+def test_the_judge_s_objective_is_the_paper_s(full):
+    """``convergence`` computes the paper's objective block by block from B = K(m − b):
+    the value ``PaperObjective`` gives."""
+    from bench.calibration.residuals import FieldResiduals
+
+    g, m = full.samples.g, full.samples.m
+    theta = np.concatenate([full.truth.K.ravel() * 1.01, full.truth.b + 0.3])
+    residuals = FieldResiduals(g, m, full.field_uT, full.dip_deg)
+    assert convergence.paper_objective(residuals, theta) == pytest.approx(
+        PaperObjective(g, m, full.field_uT, full.dip_deg)(theta)[0], rel=1e-9)

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-from bench.calibration.objective import PaperObjective
+from bench.calibration.chunks import spans
 from bench.calibration.params import unpack
 from bench.calibration.reduced import axial_field, plane_basis
 from bench.calibration.residuals import FieldResiduals
@@ -108,9 +108,22 @@ def check(g: Array, m: Array, theta: Array, reference: Array, model: str,
         objective = float(np.abs(h * h - radius**2).sum())
         objective_ref = float(np.abs(h_ref * h_ref - radius**2).sum())
     else:
-        residuals = FieldResiduals(g[clean], m[clean], field_uT, dip_deg)
+        residuals = FieldResiduals(g, m, field_uT, dip_deg, weights=clean.astype(float))
         verdict = f_test(residuals.sum_of_squares(theta), residuals.sum_of_squares(reference),
                          2 * int(clean.sum()), FULL_PARAMS)
-        objective, objective_ref = PaperObjective(g, m, field_uT, dip_deg)(
-            np.vstack([theta, reference]))
+        objective, objective_ref = (paper_objective(residuals, t) for t in (theta, reference))
     return replace(verdict, objective=float(objective), objective_ref=float(objective_ref))
+
+
+def paper_objective(residuals: FieldResiduals, theta: Array) -> float:
+    """``PaperObjective``'s value at θ on every sample (the weights of ``residuals`` are not
+    used), from B = K(m − b) a block of samples at a time: Σ |‖B‖² − F²| +
+    2F·N·rms(ĝ·B − F sin I)."""
+    magnitude = dot_sq = 0.0
+    for sl in spans(len(residuals)):
+        B = residuals.field(theta, sl)
+        magnitude += float(np.abs(np.einsum("ij,ij->i", B, B) - residuals.field_uT**2).sum())
+        dot = np.einsum("ij,ij->i", residuals.g_unit[sl], B) - residuals.dot_ref
+        dot_sq += float(dot @ dot)
+    n = len(residuals)
+    return magnitude + 2.0 * residuals.field_uT * n * float(np.sqrt(dot_sq / n))

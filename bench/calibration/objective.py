@@ -92,8 +92,12 @@ class PaperObjective:
         coef[:, 6:9] *= -2.0
         coef[:, 9] = np.add.reduce(Kb * Kb, axis=1)
         coef[:, 9] -= self.field_uT**2
-        # Σ_k w_k |c·Φ_k|, a cache-sized block of samples at a time (``chunks.py``): the
-        # (population × samples) product never exists whole.
+        return self.absolute_sum(coef)
+
+    def absolute_sum(self, coef: Array) -> Array:
+        """Σ_k w_k |c·Φ_k| for each row c of ``coef`` (P×10 quadric coefficients), a
+        cache-sized block of samples at a time (``chunks.py``): the (population × samples)
+        product never exists whole."""
         total = None
         for sl in spans(self.n, self.chunk):
             r = self._block(len(coef), sl.stop - sl.start)

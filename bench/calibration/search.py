@@ -166,26 +166,26 @@ class PolarObjective:
 
     With A = R(ω)(I + S) on the whitened readings, ‖A(m' − β)‖² = (m' − β)ᵀP²(m' − β)
     for P = I + S: the magnitude term needs no rotation, and its ten quadric coefficients
-    are a fixed linear map of (P², P²β, βᵀP²β, 1), folded into the monomials once.  The
-    penalty takes vec A and Aβ against ``PaperObjective``'s moment matrices.  Equal to
+    are a fixed linear map of (P², P²β, βᵀP²β, 1), then summed over the samples by
+    ``PaperObjective.absolute_sum``.  The penalty takes vec A and Aβ against
+    ``PaperObjective``'s moment matrices.  Equal to
     ``PaperObjective`` of ``to_model(z)`` on the raw readings (a test checks it).
     """
 
     def __init__(self, objective: PaperObjective) -> None:
         o = objective
-        self.field_uT, self.weights, self.chunk, self.n = o.field_uT, o.weights, o.chunk, o.n
+        self.objective = o
         mapping = np.zeros((14, 10))  # (vec P², P²β, βᵀP²β, 1) → quadric coefficients
         mapping[_QUADRIC_INDEX, np.arange(6)] = 1.0
         mapping[9:12, 6:9] = -2.0 * np.eye(3)
         mapping[12, 9], mapping[13, 9] = 1.0, -o.field_uT**2
-        self._phi_t = np.ascontiguousarray(mapping @ o._phi_t)
+        self._mapping = mapping
         penalty = np.hstack([o._penalty_root, o._psi_mean[:, None]])
         penalty[9:] *= -1.0  # d = (vec A, −Aβ): the sign folded into the matrix
         self._penalty = penalty
         self._penalty_offset = np.zeros(penalty.shape[1])
         self._penalty_offset[-1] = o.dot_ref
         self._penalty_scale = o._penalty_scale if o.penalty_weight else 0.0
-        self._blocks: dict[tuple[int, int], Array] = {}
         self._feature_buffers: dict[int, tuple[Array, Array]] = {}
         self.evaluations = 0
 
@@ -203,13 +203,7 @@ class PolarObjective:
         P2b = feat[:, 9:12]
         np.einsum("pij,pj->pi", P2, beta, out=P2b)
         feat[:, 12] = np.einsum("pi,pi->p", beta, P2b)
-        total = None
-        for sl in spans(self.n, self.chunk):
-            r = self._block(n, sl.stop - sl.start)
-            np.matmul(feat, self._phi_t[:, sl], out=r)
-            np.abs(r, out=r)
-            part = r @ self.weights[sl]
-            total = part if total is None else total + part
+        total = self.objective.absolute_sum(feat @ self._mapping)
         if self._penalty_scale:
             d[:, :9] = A.reshape(n, 9)
             np.einsum("pij,pj->pi", A, beta, out=d[:, 9:])
@@ -226,13 +220,6 @@ class PolarObjective:
                                                      np.empty((rows, 12)))
             buffers[0][:, 13] = 1.0
         return buffers
-
-    def _block(self, rows: int, width: int) -> Array:
-        """A contiguous buffer for a block of the product, kept between calls."""
-        block = self._blocks.get((rows, width))
-        if block is None:
-            block = self._blocks[(rows, width)] = np.empty((rows, width))
-        return block
 
 
 _SKEW = np.zeros((3, 9))  # k @ _SKEW = vec [k]×
@@ -303,19 +290,24 @@ def misfit_halfwidths(white: Array, radius: float, pairs: tuple[tuple[int, int],
     """Half-widths of the box for (S, β) around the closed-form fit, from its misfit.
 
     ``white``: the readings mapped by the fit (N×d), on a sphere (circle) of ``radius``
-    if it were exact.  r = ‖x‖ − radius; J its Jacobian in (S, β) at 0.  The bound
-    2‖r‖·√[(JᵀJ)⁻¹]_jj times ``MISFIT_MARGIN``, between the floors and caps.
+    if it were exact.  r = ‖x‖ − radius; J its Jacobian in (S, β) at 0 (JᵀJ and ‖r‖
+    summed a block of samples at a time).  The bound 2‖r‖·√[(JᵀJ)⁻¹]_jj times
+    ``MISFIT_MARGIN``, between the floors and caps.
     """
-    norm = np.linalg.norm(white, axis=1)
-    u = white / np.where(norm > 0, norm, 1.0)[:, None]
-    r = norm - radius
-    d = white.shape[1]
-    J = np.empty((len(white), len(pairs) + d))
-    for j, (a, b) in enumerate(pairs):
-        J[:, j] = u[:, a] * white[:, b] + (u[:, b] * white[:, a] if a != b else 0.0)
-    J[:, len(pairs):] = -u
-    bound = 2.0 * float(np.linalg.norm(r)) * np.sqrt(np.maximum(
-        np.diag(np.linalg.pinv(J.T @ J)), 0.0))
+    d, k = white.shape[1], len(pairs) + white.shape[1]
+    JtJ, rr = np.zeros((k, k)), 0.0
+    for sl in spans(len(white)):
+        x = white[sl]
+        norm = np.linalg.norm(x, axis=1)
+        u = x / np.where(norm > 0, norm, 1.0)[:, None]
+        r = norm - radius
+        J = np.empty((len(x), k))
+        for j, (a, b) in enumerate(pairs):
+            J[:, j] = u[:, a] * x[:, b] + (u[:, b] * x[:, a] if a != b else 0.0)
+        J[:, len(pairs):] = -u
+        JtJ += J.T @ J
+        rr += float(r @ r)
+    bound = 2.0 * np.sqrt(rr) * np.sqrt(np.maximum(np.diag(np.linalg.pinv(JtJ)), 0.0))
     half = MISFIT_MARGIN * bound
     lo = np.array([STRETCH_FLOOR] * len(pairs) + [OFFSET_FLOOR * radius] * d)
     hi = np.array([STRETCH_CAP] * len(pairs) + [radius] * d)
