@@ -23,7 +23,7 @@ from bench.calibration.optimizers import OPTIMIZERS
 from bench.calibration.optimizers.base import IterationCallback
 from bench.calibration.reduced import fit_planar
 from bench.calibration.residuals import FieldResiduals
-from bench.calibration.single_axis import detect
+from bench.calibration.single_axis import SingleAxis, detect
 from bench.samples import SampleSet
 
 Array = NDArray[np.float64]
@@ -42,6 +42,7 @@ class AutoFit:
     disturbed: Mask  # samples left out as disturbed stretches
     history: Array | None = None
     handedness_from_data: bool = True  # planar model: did the data fix the in-plane mirror?
+    single: SingleAxis | None = None  # the one-axis rotation, for the planar model
 
 
 def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None = None,
@@ -58,7 +59,7 @@ def solve(samples: SampleSet, field_uT: float, dip_deg: float, seed: int | None 
 
         theta, evaluations, channels, flagged = reweighted(planar, samples, notes)
         return AutoFit(theta, evaluations, "planar", noise(channels[0], flagged), channels,
-                       flagged, handedness_from_data=single.gravity_turns)
+                       flagged, handedness_from_data=single.gravity_turns, single=single)
 
     residuals = FieldResiduals(g, m, field_uT, dip_deg)
     theta0, start = classical.start_point(g, m, field_uT, dip_deg)
