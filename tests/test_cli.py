@@ -137,7 +137,10 @@ def test_single_axis_auto_is_reported_unidentifiable(sweep, tmp_path, capsys):
     assert isinstance(obs["unobservable"], list)
     assert all(isinstance(msg, str) for msg in obs["unobservable"])
     assert any("one axis" in msg for msg in obs["unobservable"]), obs["unobservable"]
-    assert "NOT identifiable" in out and "one axis" in out
+    # what the sub-model does identify, and that the full model is not (issue 20)
+    assert obs["identified"] == "heading-plane"
+    assert ("heading identified in the rotation plane (sub-model); full model not "
+            "identifiable:") in out and "one axis" in out
 
 
 def iso_K(capsys, path, data, seed: int) -> list[list[float]]:
