@@ -224,7 +224,13 @@ async def stop_all_mid_revolution(tmp_path: Path, pilot: Any, app: MagbenchConso
     assert app.last_summary.status == "aborted"
     assert "operator abort" in app.last_summary.outcome
     await wait_for(pilot, lambda: "aborted" in str(main(app, "#message").render()))
-    at_rest = next(t for t, rate, moving in polls if t >= sent and rate == 0 and not moving)
+
+    def polls_at_rest() -> list[float]:  # the console's own polls (5 Hz of bench time)
+        return [t for t, rate, moving in polls if t >= sent and rate == 0 and not moving]
+    # the poller is a background thread of the lock-step clock: once the run has ended it
+    # keeps the wall clock's pace, so its first poll at rest may still be on its way
+    await wait_for(pilot, polls_at_rest)
+    at_rest = polls_at_rest()[0]
     run_ = stored_run(tmp_path)
     assert run_.status == "aborted"
     return at_rest - sent

@@ -192,7 +192,8 @@ def test_a_disk_full_mid_run_fails_the_run_keeps_its_samples_and_stops_the_table
     message = str(info.value)
     assert "\n" not in message
     assert "store full: database or disk is full" in message and str(store.path) in message
-    assert "the table is stopped" in message and "recorded failed" in message
+    assert "the table is stopped" in message, message
+    assert "recorded failed" in message, message
     stored = store.list_runs(1)[0]
     assert stored.status == "failed" and stored.verdict == "none"
     assert stored.outcome == "store full: database or disk is full"
@@ -243,7 +244,8 @@ def test_a_disk_full_run_through_the_cli_is_one_line_and_exit_1(
     out, err = capsys.readouterr()
     assert code == 1, out + err
     line = one_error_line(err)
-    assert "store full: database or disk is full" in line and "recorded failed" in line
+    assert "store full: database or disk is full" in line, line
+    assert "recorded failed" in line, line
     assert cli.main(["runs"]) == 0
     assert " failed " in capsys.readouterr().out
     with Store.open(tmp_path / "magbench-data" / "magbench.sqlite") as store:
