@@ -32,10 +32,12 @@ expect = { status = "finished", verdict = "none" }
 methods = ["pso", "lm", "auto"]
 population = 8
 iterations = 20
-tilts_deg = [0.0, 60.0, 120.0, 180.0]
+# 3 revolutions at 120°/s (azimuth 0.8-0.85 × the floor; 5.8 CPU-s a case, 14.5 for the 5
+# at 60°/s this had been)
+tilts_deg = [0.0, 90.0]
 reclamp_rolls_deg = [90.0]
-reclamp_tilts_deg = [90.0]
-rate_deg_s = 60.0
+reclamp_tilts_deg = [45.0]
+rate_deg_s = 120.0
 [[nightly.checks]]
 metric = "auto.azimuth_vs_floor"
 max = 1.5
