@@ -5,16 +5,15 @@ garbage and corrupted frames cut at random.  The driver runs on a real pty: agai
 simulated sub (whose counters give exact numbers for the fault tests, and whose physics is
 deterministic from its seed, so a twin ``SensorPhysics`` predicts every frame's counts), and
 against a scripted fake device where a test needs a line the simulator will not produce
-(duplicated frames, wrong tokens, silence).  Waits have deadlines.  Driver and simulated sub
-share the lock-step clock (the test's thread one of its actors): frames are sampled and
-read at the same simulated instants in every run.  The scripted line keeps the wall clock
-(the fake device is no simulator); the tests whose point is how promptly something happens
-in wall time are marked ``realtime``.
+(duplicated frames, wrong tokens, silence).  Waits have deadlines.  The driver, the
+simulated sub and the scripted line share the lock-step clock (the test's thread one of its
+actors): frames are sampled and read, and reply timeouts run out, at the same simulated
+instants in every run.  The tests whose point is how promptly something happens in wall
+time are marked ``realtime``.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -76,8 +75,11 @@ def make_sub() -> Iterator[Callable[..., tuple[SensorSubSimulator, SensorSub]]]:
 
 @pytest.fixture
 def fake() -> Iterator[FakeDevice]:
-    dev = FakeDevice()
-    yield dev
+    """A scripted line on a lock-step clock (``fake.clock``; the test's thread an actor)."""
+    clock = LockstepClock()
+    dev = FakeDevice(clock)
+    with clock.actor():
+        yield dev
     dev.close()
 
 
@@ -404,7 +406,7 @@ def test_a_missing_port_gives_an_error_naming_it():
 
 def test_duplicated_and_late_frames_are_dropped_and_counted(fake):
     got: list[Sample] = []
-    with SensorSub(fake.path, on_sample=got.append) as sub:
+    with SensorSub(fake.path, on_sample=got.append, clock=fake.clock) as sub:
         for seq in (0, 1, 1, 2, 0, 5, 5, 6):  # 5 after a gap is delivered once 6 confirms it
             fake.write(data_frame(seq))
         samples = sub.wait_samples(5, DEADLINE_S)
@@ -418,9 +420,9 @@ def test_duplicated_and_late_frames_are_dropped_and_counted(fake):
 
 
 def test_a_command_matches_its_reply_by_token_and_ignores_stale_ones(fake):
-    with SensorSub(fake.path) as sub:
+    with SensorSub(fake.path, clock=fake.clock) as sub:
         result: list[object] = []
-        th = threading.Thread(target=lambda: result.append(sub.ping()))
+        th = fake.clock.thread(lambda: result.append(sub.ping()), "ping")
         th.start()
         (cmd,) = fake.read_frames(1)
         assert cmd[2] == sf.PING
@@ -434,13 +436,13 @@ def test_a_command_matches_its_reply_by_token_and_ignores_stale_ones(fake):
         assert sub.stats().stale_replies == 2
 
 
-@pytest.mark.realtime
 def test_no_reply_times_out_after_the_documented_retries(fake):
-    with SensorSub(fake.path, reply_timeout_s=0.1, retries=2) as sub:
-        t0 = time.monotonic()
+    with SensorSub(fake.path, reply_timeout_s=0.1, retries=2, clock=fake.clock) as sub:
+        t0 = fake.clock.now()
         with pytest.raises(SensorTimeout, match="IDENTIFY.*3 attempts"):
             sub.identify()
-        assert 0.3 <= time.monotonic() - t0 < 0.6
+        # three attempts of 0.1 s, each ending on the clock's 1 ms grid
+        assert 0.3 - 1e-9 <= fake.clock.now() - t0 <= 0.3 + 3 * 0.001 + 1e-9
         frames = fake.read_frames(3)
         assert len(set(frames)) == 1 and frames[0][2] == sf.IDENTIFY  # the same token
         assert sub.stats().retries == 2
@@ -448,7 +450,8 @@ def test_no_reply_times_out_after_the_documented_retries(fake):
 
 @pytest.mark.realtime
 def test_close_stops_the_reader_promptly_and_wait_does_not_hang(fake):
-    sub = SensorSub(fake.path)
+    """Promptly in wall time: the reader's own read timeout."""
+    sub = SensorSub(fake.path, clock=fake.clock)
     t0 = time.monotonic()
     sub.close()
     assert time.monotonic() - t0 < 0.5 and not sub._reader.is_alive()
@@ -457,12 +460,12 @@ def test_close_stops_the_reader_promptly_and_wait_does_not_hang(fake):
 
 
 def test_a_late_reply_to_an_earlier_command_is_not_taken_for_the_next(fake):
-    with SensorSub(fake.path, reply_timeout_s=0.1, retries=0) as sub:
+    with SensorSub(fake.path, reply_timeout_s=0.1, retries=0, clock=fake.clock) as sub:
         with pytest.raises(SensorTimeout):
             sub.ping()
         (first,) = fake.read_frames(1)
         result: list[object] = []
-        th = threading.Thread(target=lambda: result.append(sub.ping()))
+        th = fake.clock.thread(lambda: result.append(sub.ping()), "ping")
         th.start()
         (second,) = fake.read_frames(1)
         assert first[4] != second[4]  # a new token per command

@@ -240,8 +240,11 @@ def test_with_dropped_bytes_no_impossible_sample_and_the_intact_frames_all_come(
 
 @pytest.fixture
 def fake() -> Iterator[FakeDevice]:
-    dev = FakeDevice()
-    yield dev
+    """A scripted line on a lock-step clock (``fake.clock``; the test's thread an actor)."""
+    clock = LockstepClock()
+    dev = FakeDevice(clock)
+    with clock.actor():
+        yield dev
     dev.close()
 
 
@@ -262,7 +265,7 @@ def test_a_dropped_crc_high_byte_equal_to_a5_does_not_swallow_the_next_frame(fak
     n = 600
     frames = [frame_with_crc_high(k, 0xA5 if k % 7 == 3 else None) for k in range(n)]
     wire = b"".join(f[:-1] if k % 7 == 3 else f for k, f in enumerate(frames))
-    with SensorSub(fake.path) as sub:
+    with SensorSub(fake.path, clock=fake.clock) as sub:
         fake.write(wire)
         samples = sub.wait_samples(n, DEADLINE_S)
         st = sub.stats()
