@@ -159,12 +159,18 @@ def test_auto_on_noise_free_one_axis_data(make, how):
     assert "sensor z" in " ".join(res.observability.unobservable)
 
 
-def test_lm_on_noise_free_one_axis_data_refuses_with_a_hint():
-    from bench.errors import UserInputError
-
-    d = single_axis_sweep(400, seed=0, truth=NOISE_FREE)
-    with pytest.raises(UserInputError, match="auto"):
-        calibrate(d.samples, "lm", field_uT=d.field_uT, dip_deg=d.dip_deg)
+@pytest.mark.parametrize("make", [single_axis_sweep, drilling_spin])
+def test_lm_on_noise_free_one_axis_data_fits_the_planar_model(make):
+    """Issue 20: every method fits the identifiable sub-model on one-axis data, lm too,
+    and noise-free data are a legitimate input (issue 19): it succeeds at the truth."""
+    d = make(400, seed=0, truth=NOISE_FREE)
+    res = calibrate(d.samples, "lm", field_uT=d.field_uT, dip_deg=d.dip_deg)
+    auto = calibrate(d.samples, "auto", field_uT=d.field_uT, dip_deg=d.dip_deg)
+    assert res.model == "planar" and res.observability.identified == "heading-plane"
+    assert not res.observability.identifiable
+    assert res.metrics["field_error_rms_uT"] < 1e-4
+    np.testing.assert_allclose(res.K, auto.K, atol=1e-6)
+    np.testing.assert_allclose(res.b, auto.b, atol=1e-4)
 
 
 # --- the objective's penalty root ---------------------------------------------------------
