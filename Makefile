@@ -12,10 +12,14 @@ STAMP  := $(VENV)/.installed
 # An unmarked test is the fast tier: tests/conftest.py fails one over 2 CPU-s.
 # ARGS: more pytest options, e.g. make test ARGS="--durations=50 --cpu-report=40"
 ARGS     ?=
-PYTEST   := $(BIN)/python -m pytest $(ARGS)
+PYTEST   = $(BLAS_ONE) $(BIN)/python -m pytest $(ARGS)
 JOBS     ?= 2
 PARALLEL := -n $(JOBS) --dist loadfile
 SERIAL   := realtime or subprocess or cluster
+# One BLAS thread a test process: the xdist workers fill the cores already, and OpenBLAS's
+# own threads on the calibrations' small products only spin (2 CPU-s a wall second on the
+# station and full-attitude fits, no faster).  Set in the environment to override.
+BLAS_ONE := OPENBLAS_NUM_THREADS=$${OPENBLAS_NUM_THREADS:-1} OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}
 
 .PHONY: install demo test check lint snapshots bench nightly clean
 

@@ -2,7 +2,9 @@
 method, a search that reaches the floor, and no silent miss.
 
 Cases: random coupled sensors in four shapes (``sim_drivers/coupled.py``), scored against
-the noise floor of the same data.  The 30-sensor sweeps are ``slow``.
+the noise floor of the same data.  The 30-sensor sweeps (``slow``) are in
+``test_optimizer_shapes_data.py``, ``test_optimizer_shapes_paper.py`` and the demo's
+comparison in ``test_demo_comparison.py``: a file to an xdist worker, so they run side by side.
 """
 
 from __future__ import annotations
@@ -30,10 +32,9 @@ from bench.calibration.search import (
 )
 from bench.calibration.single_axis import detect
 from bench.samples import save_csv
-from sim_drivers.coupled import ONE_AXIS, SHAPES, case, coupled_sensor, score, shape_error
+from sim_drivers.coupled import ONE_AXIS, SHAPES, case, coupled_sensor, shape_error
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 
-SENSORS = 30
 OPTIMISERS = ("pso", "so", "iso")
 
 
@@ -257,88 +258,6 @@ def test_calibrate_search_flag_and_the_identified_line(tmp_path, capsys):
     doc = json.loads(out_json.read_text())
     assert doc["model"] == "planar" and doc["observability"]["identified"] == "none"
     assert any("do not use" in w for w in doc["warnings"])
-
-
-# --- 30 sensors × 4 shapes × 3 methods (slow) ---------------------------------------------
-
-@pytest.fixture(scope="module")
-def scores_data():
-    return [score(shape, s, m, "data") for shape in SHAPES for m in OPTIMISERS
-            for s in range(SENSORS)]
-
-
-@pytest.fixture(scope="module")
-def scores_paper():
-    return [score(shape, s, m, "paper") for shape in SHAPES for m in OPTIMISERS
-            for s in range(SENSORS)]
-
-
-@pytest.mark.slow
-def test_every_one_axis_case_is_within_twice_the_floor(scores_data):
-    worst = max((r for r in scores_data if r.shape in ONE_AXIS), key=lambda r: r.ratio)
-    assert worst.ratio <= 2.0, worst
-    assert all(r.model == "planar" for r in scores_data if r.shape in ONE_AXIS)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("shape", ["stations", "full"])
-@pytest.mark.parametrize("method", OPTIMISERS)
-def test_stations_and_full_attitude_reach_the_floor(scores_data, shape, method):
-    rows = [r for r in scores_data if r.shape == shape and r.method == method]
-    assert len(rows) == SENSORS
-    within = sum(r.ratio <= 1.5 for r in rows)
-    assert within >= 27, sorted(round(r.ratio, 2) for r in rows)
-
-
-@pytest.mark.slow
-def test_no_silent_miss_in_the_data_search(scores_data):
-    assert [r for r in scores_data if r.silent_miss] == []
-
-
-@pytest.mark.slow
-def test_no_silent_miss_in_the_paper_search(scores_paper):
-    assert [r for r in scores_paper if r.silent_miss] == []
-    # the paper's search does miss (that is what the warning is for)
-    assert any(r.warned for r in scores_paper)
-
-
-@pytest.mark.slow
-def test_lm_on_one_axis_data_fits_the_planar_model_at_the_floor():
-    for shape in ONE_AXIS:
-        for sensor in range(SENSORS):
-            r = score(shape, sensor, "lm")
-            assert r.model == "planar" and r.identified == "heading-plane"
-            assert r.ratio <= 2.0, r
-
-
-@pytest.mark.slow
-def test_the_demo_comparison_every_method_within_twice_lm_or_warned(tmp_path):
-    """The demo's azimuth sweep (its default parameters: three revolutions with a magnet
-    about, every method) on the lock-step bench: each method's heading against the
-    encoder is within 2 × lm's, or the result is warned."""
-    from bench.app.demo import METHODS, _sweep_results
-    from bench.app.runner import execute_on
-    from bench.app.session import open_bench, sim_operator
-    from bench.config import BenchConfig, StoreConfig
-    from bench.store import Store
-    from procedures import get_procedure
-
-    config = BenchConfig(store=StoreConfig(path=str(tmp_path / "store.sqlite")))
-    procedure = get_procedure("azimuth-sweep")
-    params = procedure.resolve([])  # the demo's plan: the defaults
-    assert tuple(params["methods"]) == METHODS
-    with Store.open(config.store.path) as store, open_bench(config, sim=True,
-                                                           lockstep=True) as bench:
-        summary = execute_on(bench, procedure, params, store, config.reference_field(),
-                             sim_operator(bench.sim), "test", lambda m, f: None)
-        stored = _sweep_results(store, [("azimuth-sweep", summary)])
-    results = summary.results
-    lm = results["lm"]["heading_vs_encoder_rms_deg"]
-    for method in METHODS:
-        heading = results[method]["heading_vs_encoder_rms_deg"]
-        assert heading <= 2.0 * lm or stored[method].warnings, (method, heading, lm)
-        assert results[method]["model"] == "planar"
-
 
 
 def test_the_judge_s_objective_is_the_paper_s(full):

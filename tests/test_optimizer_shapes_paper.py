@@ -1,0 +1,25 @@
+"""Issue 20's check for ``--search paper`` (slow): the paper's search as printed may miss,
+but never silently — 30 coupled sensors × 4 shapes × pso, so, iso at 20 × 600.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from sim_drivers.coupled import SHAPES, score
+
+SENSORS = 30
+OPTIMISERS = ("pso", "so", "iso")
+
+
+@pytest.fixture(scope="module")
+def scores_paper():
+    return [score(shape, s, m, "paper") for shape in SHAPES for m in OPTIMISERS
+            for s in range(SENSORS)]
+
+
+@pytest.mark.slow
+def test_no_silent_miss_in_the_paper_search(scores_paper):
+    assert [r for r in scores_paper if r.silent_miss] == []
+    # the paper's search does miss (that is what the warning is for)
+    assert any(r.warned for r in scores_paper)
