@@ -319,6 +319,9 @@ def test_a_pulled_sensor_cable_shows_link_lost_within_a_second(tmp_path: Path) -
     scenario(run)
 
 
+# slow: the session's opening and 4 s of bench time, which an idle lock-step bench keeps at
+# the wall clock's pace while the screen redraws at 10 Hz: 1.5-2.5 CPU-s by the machine
+@pytest.mark.slow
 def test_the_status_panel_polls_at_5_hz_of_bench_time(tmp_path: Path) -> None:
     async def run() -> None:
         app = make_app(tmp_path)
