@@ -77,6 +77,9 @@ class ClockFit:
         return cls(0.0, 0.0, 1.0, 0, 0.0, 0.0)
 
 
+_EPS = float(np.finfo(float).eps)
+
+
 def lower_hull(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Indices of the lower convex hull of points sorted by strictly increasing ``x``.
 
@@ -93,10 +96,14 @@ def lower_hull(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         if j - i < 2:
             continue
         xs, ys = x[i + 1:j], y[i + 1:j]
-        # < 0: strictly below the chord from i to j
-        cross = (x[j] - x[i]) * (ys - y[i]) - (y[j] - y[i]) * (xs - x[i])
+        dx, dy = xs - x[i], ys - y[i]
+        # < 0: below the chord from i to j.  A point on it in exact arithmetic comes out at
+        # ± the product's rounding, so "below" means below by more than that bound: a
+        # collinear point is then never a vertex, whichever sign the CPU's rounding gives
+        cross = (x[j] - x[i]) * dy - (y[j] - y[i]) * dx
         k = int(np.argmin(cross))
-        if cross[k] >= 0:
+        bound = 4 * _EPS * (abs(x[j] - x[i]) * abs(dy[k]) + abs(y[j] - y[i]) * abs(dx[k]))
+        if cross[k] >= -bound:
             continue
         k += i + 1
         keep.append(k)

@@ -58,6 +58,7 @@ from bench.calibration import lm
 from bench.calibration.api import CalibrationResult
 from bench.calibration.chunks import spans
 from bench.calibration.disturbance import flag_disturbed
+from bench.calibration.numerics import EPS
 from bench.calibration.observability import assess
 from bench.calibration.params import N_PARAMS, pack, unpack
 from bench.calibration.residuals import FieldResiduals
@@ -77,6 +78,10 @@ COVERAGE_PROBABILITY = 0.95  # the Monte Carlo's coverage interval
 SIGNIFICANT_DIGITS = 2
 MC_DRAWS = 2000
 MIN_STATION_SAMPLES = 2  # a scatter needs two readings
+# Two stations' U closer than this (relative) are tied for the certificate's maximum: U
+# comes out ~1e-15 apart by SIMD path where it is equal in exact arithmetic, and the
+# maximum is printed to two significant digits, so 1e-9 is far from both
+MAXIMUM_TIE_RTOL = 1e-9
 
 # PLACEHOLDER: the turntable encoders' standard uncertainty (deg, per axis).  The lab's
 # ``[traceability]`` configuration section (another change) supplies the calibrated value
@@ -391,7 +396,11 @@ class Budget:
         """Per quantity, the largest U over the stations (rounded after the maximum)."""
         out = {}
         for q, quantity in enumerate(QUANTITIES):
-            i = int(np.argmax(self.U[:, q]))
+            expanded = self.U[:, q]
+            # the first station within MAXIMUM_TIE_RTOL of the largest, not argmax: stations
+            # symmetric in exact arithmetic tie, and which of them rounding makes larger
+            # depends on the CPU's SIMD path
+            i = int(np.flatnonzero(expanded >= expanded.max() * (1.0 - MAXIMUM_TIE_RTOL))[0])
             out[quantity] = StationMaximum(round_uncertainty(self.U[i, q]), float(self.U[i, q]),
                                            UNITS[q], self.stations[i])
         return out
@@ -624,10 +633,13 @@ def monte_carlo(data: CalibrationData, theta: ArrayLike, stations: Sequence[Stat
 
 
 def _sqrtm(C: Array) -> Array:
-    """Symmetric square roots of covariance matrices (…, 3, 3), negative eigenvalues (from
-    rounding) clipped to zero."""
+    """Symmetric square roots of covariance matrices (…, 3, 3).  Eigenvalues within the
+    eigensolver's rounding of zero (3·ε·λ_max: ± that for an exactly singular covariance,
+    e.g. a reference without a dip uncertainty) count as zero: rooted they would be
+    √ε·σ_max of noise in a direction that has none."""
     w, V = np.linalg.eigh(C)
-    return np.einsum("...ij,...j,...kj->...ik", V, np.sqrt(np.clip(w, 0.0, None)), V)
+    floor = C.shape[-1] * EPS * np.max(np.abs(w), axis=-1, keepdims=True)
+    return np.einsum("...ij,...j,...kj->...ik", V, np.sqrt(np.where(w > floor, w, 0.0)), V)
 
 
 # --- GUM rounding ---------------------------------------------------------------------------

@@ -85,3 +85,19 @@ def test_the_online_map_is_robust_too():
     clean = cmap.fit().rate
     cmap.add(1e13, 200.0)
     assert abs(cmap.fit().rate / clean - 1) < 1e-6
+
+
+def test_collinear_points_are_never_hull_vertices_whatever_the_rounding():
+    """Points on a line in exact arithmetic (0.1·x is not exact in binary) come out at ±
+    rounding from the chord: none is a vertex, so the hull does not depend on the CPU."""
+    from bench.clock_map import envelope_line, lower_hull
+
+    x = np.arange(1000.0) * 0.05
+    y = 0.1 * x + 3.0
+    assert lower_hull(x, y).tolist() == [0, len(x) - 1]
+    y2 = y.copy()
+    y2[500] -= 1e-9  # a point really below is a vertex
+    assert lower_hull(x, y2).tolist() == [0, 500, len(x) - 1]
+    value, slope, _ = envelope_line(x, y)
+    assert value == pytest.approx(0.1 * x.mean() + 3.0, rel=1e-12)
+    assert slope == pytest.approx(0.1, rel=1e-12)

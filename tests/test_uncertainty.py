@@ -307,3 +307,31 @@ def test_the_monte_carlo_is_reproducible_from_its_seed(lab):
     assert not np.array_equal(a.errors, c.errors)
     with pytest.raises(UserInputError, match="draws"):
         lab.monte_carlo(SURVEY, draws=10)
+
+
+# --- decisions that do not hang on rounding (issue 19) ------------------------------------
+
+def test_the_maximum_names_the_first_of_tied_stations_whatever_the_rounding(lab):
+    """Stations whose U is equal in exact arithmetic tie for the certificate's maximum: the
+    first is named, whichever of them another SIMD path makes a few ulp larger."""
+    import dataclasses
+
+    budget = lab.budget()
+    components = np.broadcast_to(budget.components[:1], budget.components.shape).copy()
+    components[-1] *= 1.0 + 8.0 * np.finfo(float).eps
+    tied = dataclasses.replace(budget, components=components)
+    for quantity, top in tied.maximum().items():
+        assert top.station == budget.stations[0], quantity
+    components[-1] *= 1.0 + 1e-6  # a real difference still wins
+    ahead = dataclasses.replace(budget, components=components)
+    assert {top.station for top in ahead.maximum().values()} == {budget.stations[-1]}
+
+
+def test_the_square_root_of_a_singular_covariance_has_no_rounding_noise():
+    """A covariance singular in exact arithmetic (no spread along one axis) has a root that
+    is zero along that axis, not √ε·σ of noise from an eigenvalue of ±ε·λ_max."""
+    R = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))[0]
+    C = R @ np.diag([4.0, 1e-2, 0.0]) @ R.T
+    root = unc._sqrtm(C[None])[0]
+    np.testing.assert_allclose(root @ root, C, atol=1e-14)
+    assert np.max(np.abs(root @ R[:, 2])) < 1e-14  # √ε·2 would be 3e-8
