@@ -54,6 +54,7 @@ from reports.comparison import (  # noqa: E402
     noise_floor,
     row_for,
 )
+from reports.paper import SENSOR_B, SENSOR_K, TABLE2  # noqa: E402
 from sim_drivers.datasets import SyntheticSet, full_attitude, single_axis_sweep  # noqa: E402
 from sim_drivers.physics import SensorErrors  # noqa: E402
 
@@ -107,10 +108,6 @@ def median_rows(rows: list[ComparisonRow]) -> ComparisonRow:
 
 # --- the paper's comparison, reported beside its figures (not judged) -------------------
 
-PAPER_K = np.array([[0.9003, 0.3042, -0.3003], [-0.5001, 0.9006, 0.6], [-0.3011, 0.4006, 1.6]])
-PAPER_B = np.array([-49.9979, 12.0036, 24.0])
-PAPER_FIGURES = {  # mean run time (s), field-magnitude error (±µT), mean |azimuth error| (°)
-    "pso": (12.98, 2.0, 5.4), "so": (8.47, 1.2, 4.6), "iso": (6.83, 0.2, 2.1)}
 
 
 def paper_comparison(seeds: int, population: int, iterations: int) -> None:
@@ -119,7 +116,7 @@ def paper_comparison(seeds: int, population: int, iterations: int) -> None:
     run time, field-magnitude error (max |‖B‖ − F|, the paper's ±) and mean absolute
     azimuth error (plane heading on the revolution, its constant part included), beside
     the paper's figures, with the ranking as measured."""
-    truth = SensorErrors(K=PAPER_K, b=PAPER_B)
+    truth = SensorErrors(K=SENSOR_K, b=SENSOR_B)
     sets = {"revolution": lambda seed: single_axis_sweep(1200, seed, truth=truth),
             "full-attitude": lambda seed: full_attitude(1200, seed, truth=truth)}
     print(f"\nthe paper's comparison: its Table 2 K and b, {population} × {iterations}, "
@@ -140,7 +137,8 @@ def paper_comparison(seeds: int, population: int, iterations: int) -> None:
                 runs.append((res.runtime_s, field_err, mean_abs_angle(data, res.K, res.b)))
             t, f, a = (statistics.mean(v) for v in zip(*runs, strict=True))
             scores[method] = a
-            pt, pf, pa = PAPER_FIGURES[method]
+            paper = TABLE2[method]
+            pt, pf, pa = paper.runtime_s, paper.field_error_uT, paper.azimuth_mae_deg
             print(f"  {name:14s} {method:6s} {t:8.3f} {f:11.3f} {a:9.2f}   "
                   f"       {pt:6.2f} {pf:5.1f} {pa:5.1f}")
         ranking = " < ".join(sorted(scores, key=scores.get))

@@ -14,12 +14,11 @@ from bench.calibration.params import apply
 from bench.calibration.screening import GROSS_FRACTION, RESIDUAL_FACTOR, screen
 from bench.errors import UserInputError
 from bench.samples import SampleSet
+from reports.paper import SENSOR_B, SENSOR_K
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 from sim_drivers.physics import SensorErrors
 
-PAPER = SensorErrors(K=np.array([[0.9003, 0.3042, -0.3003], [-0.5001, 0.9006, 0.6],
-                                 [-0.3011, 0.4006, 1.6]]),
-                     b=np.array([-49.9979, 12.0036, 24.0]))
+PAPER = SensorErrors(K=SENSOR_K, b=SENSOR_B)
 SCALES = (3.0, 10.0, 1e6)
 N = 400
 

@@ -18,11 +18,11 @@ from bench.calibration.evaluation import plane_heading_error_deg
 from bench.calibration.params import apply
 from bench.calibration.reduced import fit_planar, plane_basis
 from bench.calibration.single_axis import detect, gravity_axis, raw_plane
+from reports.paper import SENSOR_B as PAPER_B
+from reports.paper import SENSOR_K as PAPER_K
 from sim_drivers.datasets import drilling_spin, full_attitude, single_axis_sweep
 from sim_drivers.physics import SensorErrors
 
-PAPER_K = np.array([[0.9003, 0.3042, -0.3003], [-0.5001, 0.9006, 0.6], [-0.3011, 0.4006, 1.6]])
-PAPER_B = np.array([-49.9979, 12.0036, 24.0])
 FLOOR_FACTOR = 2.0
 
 
