@@ -33,6 +33,10 @@ HEADING_PROCEDURES = ("azimuth-sweep",)
 rate, so the heading can be checked against the encoder.  Not drilling-sim: at 20 rad/s a
 millisecond of pairing is 1.1° (docs/timing.md); not multi-position: its turns are about
 the table's axis at a tilt, not about the sensor's."""
+SPIN_PROCEDURES = ("drilling-sim",)
+"""Procedures that spin the sub about its own axis for many turns: the paper's Fig. 6
+(absolute azimuth error against sample) is drawn against the encoder, whose pairing bound
+at the spin rate the caption states."""
 _ATTEMPT = re.compile(r"^(?P<base>.*) \(attempt (?P<n>\d+)\)$")
 
 
@@ -53,6 +57,8 @@ class _Data:
     revolutions: list[SampleSet] = field(default_factory=list)
     revolution_labels: list[str] = field(default_factory=list)
     heading: dict[str, list[np.ndarray]] = field(default_factory=dict)  # label → per rev
+    spin: SampleSet | None = None  # a spin's paired samples (SPIN_PROCEDURES)
+    azimuth: dict[str, np.ndarray] = field(default_factory=dict)  # label → per sample
 
 
 def render_run_report(store: Store, run_key: Any) -> str:
@@ -120,6 +126,12 @@ def _data(store: Store, run: Run, results: Sequence[StoredResult],
         if data.revolutions:
             data.heading = {label: survey.heading_vs_encoder_deg(data.revolutions, r.K, r.b)
                             for label, r in zip(labels, results, strict=True)}
+    if run.procedure in SPIN_PROCEDURES:
+        spin = _paired(store, run, data.segments[-1])
+        if len(spin) >= 2:
+            data.spin = spin
+            data.azimuth = {label: survey.heading_vs_encoder_deg([spin], r.K, r.b)[0]
+                            for label, r in zip(labels, results, strict=True)}
     return data
 
 
@@ -171,6 +183,14 @@ def build_figures(run: Run, results: Sequence[StoredResult], labels: Sequence[st
             "(the seed paper's Fig. 6, against the encoder instead of a 0° reference).",
             plots.heading_error([r.outer_deg for r in data.revolutions], data.heading,
                                 data.revolution_labels))
+    if data.azimuth and data.spin is not None:
+        add("azimuth", "Azimuth absolute error against sample",
+            "The calibrated heading (paper eq. 1; on the vertical spin it is the magnetic "
+            "toolface) minus the encoder angle, with the sign and one constant fitted (the "
+            "mounting, and the heading reference one-axis data cannot fix), absolute, per "
+            "sample (the seed paper's Fig. 6, against the encoder instead of a 0° "
+            "reference). " + _pairing_note(run, data.spin),
+            plots.azimuth_error(data.azimuth, "against the encoder"))
     histories = {label: r.history for label, r in zip(labels, results, strict=True)
                  if r.history is not None}
     direct = [label for label, r in zip(labels, results, strict=True) if r.history is None]
@@ -191,6 +211,17 @@ def build_figures(run: Run, results: Sequence[StoredResult], labels: Sequence[st
         "Each station's error per quantity; dashed lines are the limits the verdict was "
         "given against.", plots.verification(measurements))
     return figures
+
+
+def _pairing_note(run: Run, spin: SampleSet) -> str:
+    """What the encoder reference is worth at the spin's rate: its time bound in degrees."""
+    rate = run.parameters.get("spin_rad_s")
+    if spin.pair_bound_s is None or not isinstance(rate, int | float):
+        return ""
+    worst = float(np.nanmax(spin.pair_bound_s)) * np.degrees(float(rate))
+    return (f"The angles' time bound is {1e3 * float(np.nanmax(spin.pair_bound_s)):.2f} ms "
+            f"at most, {worst:.2f}° at {float(rate):g} rad/s: an error below that may be the "
+            "pairing's, not the calibration's (docs/timing.md).")
 
 
 def _field_limit_uT(run: Run) -> float | None:

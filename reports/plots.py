@@ -43,6 +43,8 @@ METHOD_COLOURS = {"lm": "tab:blue", "auto": "tab:green", "pso": "tab:orange",
                   "so": "tab:purple", "iso": "tab:red"}
 PASS_COLOUR, FAIL_COLOUR = "tab:green", "tab:red"
 MAX_POINTS = 20_000  # per scatter
+TIME_AXIS = "time since the first sample (s)"
+SAMPLE_AXIS = "sample"
 
 
 @dataclass(frozen=True)
@@ -70,8 +72,9 @@ class Check(Protocol):
 
 
 def colour(label: str) -> str:
-    """The same colour for a method in every figure (``lm#2`` shares ``lm``'s)."""
-    return METHOD_COLOURS.get(label.split("#")[0], "tab:gray")
+    """The same colour for a method in every figure (``lm#2`` and ``iso --search paper``
+    share ``lm``'s and ``iso``'s)."""
+    return METHOD_COLOURS.get(label.split("#")[0].split(" ")[0], "tab:gray")
 
 
 # --- Fig. 3: the horizontal circle -----------------------------------------------------
@@ -138,10 +141,11 @@ def _plane_basis(axis: ArrayLike | None) -> tuple[Array, Array, tuple[str, str]]
 
 # --- Fig. 5: field magnitude error against time ----------------------------------------
 def field_error(t_s: ArrayLike, m: ArrayLike, fits: Sequence[Fit], field_uT: float,
-                limit_uT: float | None = None) -> bytes | None:
+                limit_uT: float | None = None, x_label: str = TIME_AXIS) -> bytes | None:
     """|K(m − b)| − F against time, one panel per method (the paper's Fig. 5), with the
     run's total-field tolerance as dotted lines.  Gaps in the recording (between
-    revolutions) are left as gaps, not bridged by a line."""
+    revolutions) are left as gaps, not bridged by a line.  ``t_s`` may be the sample
+    number instead (``x_label=SAMPLE_AXIS``), as the paper draws it."""
     t, m = np.asarray(t_s, float), np.asarray(m, float)
     if len(m) == 0 or not fits:
         return None
@@ -162,9 +166,10 @@ def field_error(t_s: ArrayLike, m: ArrayLike, fits: Sequence[Fit], field_uT: flo
                      f"max |e| {np.max(np.abs(err)):.3f} µT")
         ax.set_ylabel("µT", fontsize=SMALL_PT)
         _ticks(ax, nbins=4)
-    axes[-1].set_xlabel("time since the first sample (s)", fontsize=SMALL_PT)
-    lim = "" if limit_uT is None else f"; dotted: ±{limit_uT:g} µT tolerance"
-    fig.suptitle(f"Field magnitude error |B| − {field_uT:.3f} µT against time{lim}",
+    axes[-1].set_xlabel(x_label, fontsize=SMALL_PT)
+    lim = "" if limit_uT is None else f"; dotted: ±{limit_uT:g} µT"
+    against = "sample" if x_label == SAMPLE_AXIS else "time"
+    fig.suptitle(f"Field magnitude error |B| − {field_uT:.3f} µT against {against}{lim}",
                  fontsize=TEXT_PT)
     return _png(fig)
 
@@ -209,6 +214,30 @@ def heading_error(outer_deg: Sequence[ArrayLike], errors: Mapping[str, Sequence[
     axes[-1].set_xlabel("turntable outer-axis encoder (deg)", fontsize=SMALL_PT)
     fig.suptitle("Heading error against the turntable encoder (constant offset per "
                  "revolution removed)", fontsize=TEXT_PT)
+    return _png(fig)
+
+
+def azimuth_error(errors: Mapping[str, ArrayLike], reference: str) -> bytes | None:
+    """Each method's absolute azimuth error against the sample number, one panel per
+    method, its mean dashed (the paper's Fig. 6, "mean absolute error 2.1°"); ``reference``
+    says what the error is taken against (the figure's title ends with it)."""
+    series = {k: np.abs(np.asarray(v, float)) for k, v in errors.items() if np.size(v)}
+    if not series:
+        return None
+    fig = _figure(WIDTH_IN, 0.4 + 1.15 * len(series))
+    axes = fig.subplots(len(series), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (label, err) in zip(axes, series.items(), strict=True):
+        keep = _envelope(err)
+        ax.plot(np.arange(len(err))[keep], err[keep], lw=0.7, color=colour(label))
+        mean = float(np.mean(err))
+        ax.axhline(mean, color="k", lw=0.8, ls="--")
+        ax.set_ylim(bottom=0.0)
+        _panel_title(ax, f"{label}: mean |e| {mean:.3f}°, max {np.max(err):.3f}°")
+        ax.set_ylabel("deg", fontsize=SMALL_PT)
+        _ticks(ax, nbins=4)
+    axes[-1].set_xlabel(SAMPLE_AXIS, fontsize=SMALL_PT)
+    fig.suptitle(f"Azimuth absolute error against sample (dashed: the mean), {reference}",
+                 fontsize=TEXT_PT)
     return _png(fig)
 
 
@@ -383,5 +412,6 @@ def _png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-__all__ = ["DPI", "WIDTH_IN", "Check", "Fit", "colour", "convergence", "coverage",
-           "field_error", "heading_error", "horizontal_circle", "verification"]
+__all__ = ["DPI", "SAMPLE_AXIS", "TIME_AXIS", "WIDTH_IN", "Check", "Fit", "azimuth_error",
+           "colour", "convergence", "coverage", "field_error", "heading_error",
+           "horizontal_circle", "verification"]
