@@ -96,11 +96,13 @@ def _header(drilling: Experiment, turntable: Experiment, wall_s: float | None,
 # --- summary -----------------------------------------------------------------------------
 def _summary_section(drilling: Experiment, turntable: Experiment) -> str:
     parts = ["<section id=\"summary\"><h2>Summary: the paper's figures and ours</h2>",
+             "<h3>Simulated drilling</h3>",
              _summary_table(drilling, True,
                             "Simulated drilling (the paper's Table 2, Figs. 5 and 6). Field "
                             "error range: the largest |‖B‖ − F| (the paper's ±); azimuth: mean "
                             "absolute error; our figures are means over the seeds, the "
                             "azimuth's spread over them in brackets."),
+             "<h3>Turntable</h3>",
              _summary_table(turntable, False,
                             "Turntable, 6°/s (the paper's Fig. 3 only: it gives no figures "
                             "for this run). The magnet moved between revolutions is not a "
@@ -154,6 +156,19 @@ def _summary_row(s: Summary, seeds: int, cls: str = "") -> str:
             f"<td class=\"num\">{s.warned}/{seeds}</td></tr>")
 
 
+TIE = 0.02  # relative: figures closer than 2 % rank equal
+
+
+def _order(summaries: Sequence[Summary], key: str, unit: str) -> str:
+    """``iso < so < pso``, or a tie when the figures are all within ``TIE`` of each other
+    (an order among equals would be noise)."""
+    values = [getattr(s, key) for s in summaries]
+    if max(values) - min(values) <= TIE * min(values):
+        return (f"a tie ({', '.join(s.label.split(' ')[0] for s in summaries)} all "
+                f"{min(values):.3f}–{max(values):.3f}{unit})")
+    return " < ".join(label.split(" ")[0] for label in ranking(summaries, key))
+
+
 def _ranking_text(summaries: Sequence[Summary], with_paper: bool) -> str:
     ours = {s.label: s for s in summaries}
     parts = []
@@ -162,10 +177,8 @@ def _ranking_text(summaries: Sequence[Summary], with_paper: bool) -> str:
                 if f"{m} --search {search}" in ours]
         if not mine:
             continue
-        by = " < ".join(label.split(" ")[0] for label in
-                        ranking(mine, "azimuth_less_constant_deg"))
-        by_field = " < ".join(label.split(" ")[0] for label in
-                              ranking(mine, "field_range_uT"))
+        by = _order(mine, "azimuth_less_constant_deg", "°")
+        by_field = _order(mine, "field_range_uT", " µT")
         parts.append(f"--search {search}: by azimuth (less its constant) {by}, by field "
                      f"range {by_field}")
     text = "Ranking as measured, best first: " + "; ".join(parts) + "."
@@ -179,7 +192,7 @@ def _statements(drilling: Experiment, turntable: Experiment) -> str:
     d = {s.label: s for s in (summarise(drilling, lb) for lb in drilling.labels())}
     floor = drilling.floor
     iso_paper, iso_data = d.get("iso --search paper"), d.get("iso --search data")
-    constant = float(np.mean([s.azimuth_mae_deg for s in d.values()]))
+    constant = float(np.median([s.azimuth_mae_deg for s in d.values()]))
     items = [
         "<b>Reproduced.</b> Every method compensates the drilling data: the field error "
         "range of PSO, SO and ISO with --search data is "
@@ -206,6 +219,12 @@ def _statements(drilling: Experiment, turntable: Experiment) -> str:
         f"{floor.azimuth_mae_less_constant_deg:.3f}°). The paper's 2.1° is not what a "
         "heading reference-free error would give either: its figure cannot be matched "
         "without its reference convention, which it does not state.",
+        "<b>The floor.</b> It is what the true K and b give on the same samples. The "
+        "fits come below it in the field error (±"
+        + (f"{iso_data.field_range_uT:.2f}" if iso_data else "?")
+        + f" against ±{floor.field_range_uT:.2f} µT): the paper's K amplifies the raw noise "
+        "along the axis (k9 = 1.6), while the one-axis sub-model holds its axial row at unit "
+        "scale, so less noise reaches |B|. On the turntable the moved magnet sets the floor.",
         "<b>Identifiability.</b> Both experiments are one-axis data: the calibrator says "
         "the full 12-parameter model is not identifiable and fits the in-plane sub-model "
         "(model planar). Table 2's k7–k9 (the axial row) are held at prior values and "
@@ -231,19 +250,32 @@ def _table2(exp: Experiment) -> str:
     columns: list[tuple[str, str, list[str], str]] = []  # (group, head, cells, css)
     for method in paper.METHODS:
         p = paper.TABLE2[method]
-        columns.append((method.upper(), "paper", [_k(v, i) for i, v in enumerate(p.k)]
+        columns.append((method.upper(), "paper's", [_k(v, i) for i, v in enumerate(p.k)]
                         + [f"{p.runtime_s:.2f} s"], "paper"))
         for search in ("paper", "data"):
             label = f"{method} --search {search}"
             if exp.of(label):
-                columns.append((method.upper(), f"ours, --search {search}",
+                columns.append((method.upper(), f"ours, {search}",
                                 _ours(exp, label), ""))
+    others: list[tuple[str, str, list[str], str]] = []
     for label in ("lm", "auto"):
         if exp.of(label):
-            columns.append((label, "ours", _ours(exp, label), ""))
+            others.append((label, "ours", _ours(exp, label), ""))
     truth = [*exp.truth_K.reshape(-1), *exp.truth_b]
-    columns.append(("truth", "simulated", [_k(v, i) for i, v in enumerate(truth)] + ["—"],
-                    "truth"))
+    others.append(("truth", "simulated", [_k(v, i) for i, v in enumerate(truth)] + ["—"],
+                   "truth"))
+    caption = ("The paper's Table 2 (simulated drilling) beside ours from the bench's "
+               "drilling-sim run: K (k1–k9, row by row) and b (k10–k12, µT) of B = K(m − b), "
+               "each of ours from the seed with the median azimuth error; the mean run time "
+               "over the seeds (ours in ms). — : a parameter the one-axis sub-model holds "
+               "at its prior value (the axial row), not estimated.")
+    rest = ("lm and auto on the same data, and the truth: the simulated sensor (the paper's "
+            "ISO column) with the collar magnet's field added to b.")
+    return ("<section id=\"table2\"><h2>Table 2: parameters and mean run time</h2>"
+            + _param_table(columns, caption) + _param_table(others, rest) + "</section>")
+
+
+def _param_table(columns: list[tuple[str, str, list[str], str]], caption: str) -> str:
     groups: list[tuple[str, int]] = []
     for group, *_ in columns:
         if groups and groups[-1][0] == group:
@@ -260,17 +292,9 @@ def _table2(exp: Experiment) -> str:
         cells = "".join(f"<td class=\"num {css}\" data-k=\"{i + 1}\">{_e(c[i])}</td>"
                         for _, _, c, css in columns)
         rows.append(f"<tr{sep}><th>{name}</th>{cells}</tr>")
-    caption = ("The paper's Table 2 (simulated drilling) beside ours from the bench's "
-               "drilling-sim run: K (k1–k9, row by row) and b (k10–k12, µT) of B = K(m − b), "
-               "each of ours from the seed with the median azimuth error; the mean run time "
-               "over the seeds (ours in ms). — : a parameter the one-axis sub-model holds "
-               "at its prior value (the axial row), not estimated. The truth column is the "
-               "simulated sensor (the paper's ISO column) with the collar magnet's field "
-               "added to b.")
-    return (f"<section id=\"table2\"><h2>Table 2: parameters and mean run time</h2>"
-            f"<div class=\"wide\"><table class=\"grid table2\"><caption>{_e(caption)}"
+    return (f"<div class=\"wide\"><table class=\"grid table2\"><caption>{_e(caption)}"
             f"</caption><thead><tr><th></th>{top}</tr><tr><th>parameter</th>{sub}</tr>"
-            f"</thead><tbody>{''.join(rows)}</tbody></table></div></section>")
+            f"</thead><tbody>{''.join(rows)}</tbody></table></div>")
 
 
 def _ours(exp: Experiment, label: str) -> list[str]:

@@ -231,7 +231,7 @@ def azimuth_error(errors: Mapping[str, ArrayLike], reference: str) -> bytes | No
         ax.plot(np.arange(len(err))[keep], err[keep], lw=0.7, color=colour(label))
         mean = float(np.mean(err))
         ax.axhline(mean, color="k", lw=0.8, ls="--")
-        ax.set_ylim(bottom=0.0)
+        ax.set_ylim(0.0, 1.12 * float(np.max(err)) or 1.0)  # a flat line off the frame
         _panel_title(ax, f"{label}: mean |e| {mean:.3f}°, max {np.max(err):.3f}°")
         ax.set_ylabel("deg", fontsize=SMALL_PT)
         _ticks(ax, nbins=4)
