@@ -21,7 +21,7 @@ SERIAL   := realtime or subprocess or cluster
 # station and full-attitude fits, no faster).  Set in the environment to override.
 BLAS_ONE := OPENBLAS_NUM_THREADS=$${OPENBLAS_NUM_THREADS:-1} OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}
 
-.PHONY: install demo test check lint snapshots bench nightly clean
+.PHONY: install demo test check lint snapshots bench paper nightly clean
 
 install: $(STAMP)
 
@@ -56,6 +56,11 @@ snapshots: install
 bench: install
 	$(BIN)/python -m pip install --quiet -e '.[test,benchmark]'
 	$(BIN)/python benchmarks/run_all.py
+
+# The seed paper's two experiments on the simulated bench, its Table 2 and Figs. 3, 5, 6
+# beside ours: paper-reproduction.html (about 2 min).  ARGS: e.g. ARGS="--seeds 1".
+paper: install
+	$(BLAS_ONE) $(BIN)/python benchmarks/paper_reproduction.py $(ARGS)
 
 nightly: install
 	$(BIN)/magbench nightly --out nightly

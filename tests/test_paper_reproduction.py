@@ -19,13 +19,20 @@ SHORT = dict(seeds=1, population=8, iterations=30,
 
 
 @pytest.fixture(scope="module")
-def page(tmp_path_factory) -> str:
+def reproduction(tmp_path_factory):
     from paper_experiments import Plan, run_experiments
+
+    work = tmp_path_factory.mktemp("paper")
+    return work, run_experiments(Plan(**SHORT), work)
+
+
+@pytest.fixture(scope="module")
+def page(reproduction) -> str:
     from paper_reproduction import claims
 
     from reports.paper_page import TargetLine, render_page
 
-    experiments = run_experiments(Plan(**SHORT), tmp_path_factory.mktemp("paper"))
+    experiments = reproduction[1]
     lines = [TargetLine(*c, True) for c in claims(experiments["drilling"])]
     return render_page(experiments, lines, 1.0, "test")
 
@@ -70,3 +77,18 @@ def test_the_page_has_the_summary_the_floor_and_the_statements(page):
     statements = page[page.index('id="statements"'):page.index('id="table2"')]
     assert "Not reproduced" in statements and "Azimuth convention" in statements
     assert 'id="targets"' in page and "paper_iso_field_range_uT" in page
+
+
+@pytest.mark.slow
+def test_the_drilling_runs_report_draws_the_same_figures_per_method(reproduction):
+    """Item 3: the run report of the drilling run has Figs. 3, 5 and 6 (the azimuth error
+    against the encoder, drawn by the same ``plots.azimuth_error``), one panel per method."""
+    from bench.store import Store
+    from reports.html_report import render_run_report
+
+    work, experiments = reproduction
+    with Store.open(work / "drilling" / "store.sqlite") as store:
+        html = render_run_report(store, experiments["drilling"].run_uid)
+    for key in ("circle", "field", "azimuth"):
+        assert f'<figure id="fig-{key}"><img src="data:image/png;base64,' in html, key
+    assert "time bound" in html
