@@ -58,6 +58,7 @@ class _Data:
     revolution_labels: list[str] = field(default_factory=list)
     heading: dict[str, list[np.ndarray]] = field(default_factory=dict)  # label → per rev
     spin: SampleSet | None = None  # a spin's paired samples (SPIN_PROCEDURES)
+    spin_bound_s: float | None = None  # the largest time bound of the spin's angles
     azimuth: dict[str, np.ndarray] = field(default_factory=dict)  # label → per sample
 
 
@@ -130,6 +131,8 @@ def _data(store: Store, run: Run, results: Sequence[StoredResult],
         spin = _paired(store, run, data.segments[-1])
         if len(spin) >= 2:
             data.spin = spin
+            bounds = store.samples(run.ref, [data.segments[-1]]).pair_bound_s
+            data.spin_bound_s = None if bounds is None else float(np.nanmax(bounds))
             data.azimuth = {label: survey.heading_vs_encoder_deg([spin], r.K, r.b)[0]
                             for label, r in zip(labels, results, strict=True)}
     return data
@@ -189,7 +192,7 @@ def build_figures(run: Run, results: Sequence[StoredResult], labels: Sequence[st
             "toolface) minus the encoder angle, with the sign and one constant fitted (the "
             "mounting, and the heading reference one-axis data cannot fix), absolute, per "
             "sample (the seed paper's Fig. 6, against the encoder instead of a 0° "
-            "reference). " + _pairing_note(run, data.spin),
+            "reference). " + _pairing_note(run, data.spin_bound_s),
             plots.azimuth_error(data.azimuth, "against the encoder"))
     histories = {label: r.history for label, r in zip(labels, results, strict=True)
                  if r.history is not None}
@@ -213,13 +216,13 @@ def build_figures(run: Run, results: Sequence[StoredResult], labels: Sequence[st
     return figures
 
 
-def _pairing_note(run: Run, spin: SampleSet) -> str:
+def _pairing_note(run: Run, bound_s: float | None) -> str:
     """What the encoder reference is worth at the spin's rate: its time bound in degrees."""
     rate = run.parameters.get("spin_rad_s")
-    if spin.pair_bound_s is None or not isinstance(rate, int | float):
+    if bound_s is None or not isinstance(rate, int | float):
         return ""
-    worst = float(np.nanmax(spin.pair_bound_s)) * np.degrees(float(rate))
-    return (f"The angles' time bound is {1e3 * float(np.nanmax(spin.pair_bound_s)):.2f} ms "
+    worst = bound_s * np.degrees(float(rate))
+    return (f"The angles' time bound is {1e3 * bound_s:.2f} ms "
             f"at most, {worst:.2f}° at {float(rate):g} rad/s: an error below that may be the "
             "pairing's, not the calibration's (docs/timing.md).")
 
