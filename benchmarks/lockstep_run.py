@@ -25,8 +25,8 @@ from targets import target  # benchmarks/targets.py, beside this script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.app.bench_factory import open_bench, sim_operator  # noqa: E402
 from bench.app.runner import execute_on  # noqa: E402
-from bench.app.session import open_bench, sim_operator  # noqa: E402
 from bench.config import BenchConfig, StoreConfig  # noqa: E402
 from bench.store import Store  # noqa: E402
 from procedures import get_procedure  # noqa: E402

@@ -22,9 +22,9 @@ from targets import target  # benchmarks/targets.py, beside this script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.app.nightly_case import CaseSpec, is_timing  # noqa: E402
-from bench.app.nightly_exec import run_local  # noqa: E402
-from bench.app.nightly_scenarios import DEFAULT_DIR, load_dir  # noqa: E402
+from bench.app.nightly.case import CaseSpec, is_timing  # noqa: E402
+from bench.app.nightly.execution import run_local  # noqa: E402
+from bench.app.nightly.scenarios import DEFAULT_DIR, load_dir  # noqa: E402
 
 LIMIT_S = 600.0  # the default set within 10 minutes on this 2-core machine
 

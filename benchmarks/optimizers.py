@@ -46,7 +46,7 @@ from bench.calibration.objective import PaperObjective  # noqa: E402
 from bench.calibration.optimizers import OPTIMIZERS  # noqa: E402
 from bench.calibration.params import apply, paper_bounds, unpack  # noqa: E402
 from bench.calibration.search import ISO_OPTIONS, SEARCHES, full_space  # noqa: E402
-from bench.samples import save_csv  # noqa: E402
+from bench.reference.samples import save_csv  # noqa: E402
 from reports.comparison import (  # noqa: E402
     ComparisonRow,
     angle_error,
@@ -163,7 +163,7 @@ RSS_LIMIT_MB = {"pso": 300.0, "so": 300.0, "iso": 300.0, "auto": 300.0, "lm": 30
 CHILD = """
 import resource, sys, time
 sys.path.insert(0, {root!r})
-from bench.samples import load_csv
+from bench.reference.samples import load_csv
 from bench.calibration import calibrate
 t = time.perf_counter()
 samples = load_csv({csv!r})

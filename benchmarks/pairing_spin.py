@@ -4,7 +4,8 @@
 
 The simulated sub streams at 100 Hz on a real pty, its table a ``MotionModel`` spun up to
 1146°/s at 1200°/s²; the encoder recorder polls every 20 ms on the host's wall clock, and
-every sample is paired (``bench.pairing.pair``) and compared with the model's true angle at
+every sample is paired (``bench.acquisition.pairing.pair``) and compared with the model's true
+angle at
 the sample's own time.  The error depends on how late the machine's load makes the polls
 and the reads, so it is a figure of the machine, not a test's verdict: the tests assert only
 that the truth lies inside each sample's own bound (``tests/test_driver_pairing.py``), and
@@ -25,8 +26,8 @@ from targets import target  # benchmarks/targets.py, beside this script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.acquisition.pairing import AngleRecorder, pair  # noqa: E402
 from bench.geomag import ReferenceField  # noqa: E402
-from bench.pairing import AngleRecorder, pair  # noqa: E402
 from drivers.sensor_sub import Sample, SensorSub  # noqa: E402
 from sim_drivers.clock import SimClock, device_ticks  # noqa: E402
 from sim_drivers.motion import AxisId, Command, Mode, MotionModel  # noqa: E402

@@ -11,7 +11,7 @@
    polls the row count, giving how long after add() a row is visible to other readers (the
    most a crash could lose).
 4. Read back: samples() and export_csv() of the whole sustained run, and the check of its
-   digest chain and seal (``bench.chain.verify_run``, what ``show`` and ``certificate
+   digest chain and seal (``bench.integrity.chain.verify_run``, what ``show`` and ``certificate
    verify`` pay per run).
 
 The store goes in a temporary folder unless ``--dir`` names one (use the bench PC's disk:
@@ -33,8 +33,8 @@ from targets import target  # benchmarks/targets.py, beside this script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.chain import verify_run  # noqa: E402
-from bench.keys import KeyStore  # noqa: E402
+from bench.integrity.chain import verify_run  # noqa: E402
+from bench.integrity.keys import KeyStore  # noqa: E402
 from bench.ports import Sample  # noqa: E402
 from bench.store import Store  # noqa: E402
 

@@ -25,9 +25,9 @@ from targets import target  # benchmarks/targets.py, beside this script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench import uncertainty as unc  # noqa: E402
 from bench.calibration import calibrate  # noqa: E402
 from bench.calibration.params import pack  # noqa: E402
+from bench.certification import uncertainty as unc
 from bench.geomag import ReferenceField  # noqa: E402
 from sim_drivers.datasets import full_attitude, verification_stations  # noqa: E402
 from sim_drivers.physics import (  # noqa: E402

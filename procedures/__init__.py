@@ -11,7 +11,7 @@ import inspect
 import pkgutil
 
 from bench.errors import UserInputError
-from bench.procedure import Procedure
+from bench.run.procedure import Procedure
 
 
 def registry() -> dict[str, type[Procedure]]:

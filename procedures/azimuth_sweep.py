@@ -13,9 +13,9 @@ from typing import Any
 
 from pydantic import Field
 
-from bench.engine import RunContext
-from bench.plan import Plan
-from bench.procedure import Procedure
+from bench.run.engine import RunContext
+from bench.run.plan import Plan
+from bench.run.procedure import Procedure
 from procedures.common import (
     Planner,
     SolverParameters,

@@ -10,14 +10,14 @@ import numpy as np
 from pydantic import Field
 
 from bench.calibration import calibrate
-from bench.engine import RunContext
 from bench.errors import UserInputError
-from bench.operator import OperatorAbort
-from bench.plan import Plan, PlannedSolve, PlannedStep, move_time
 from bench.ports import Axis
-from bench.procedure import SEED_MAX, Parameters, choice_list
-from bench.samples import SampleSet
-from bench.survey import heading_vs_encoder_rms  # in the core: reports compute it too
+from bench.reference.samples import SampleSet
+from bench.reference.survey import heading_vs_encoder_rms  # in the core: reports compute it too
+from bench.run.engine import RunContext
+from bench.run.operator import OperatorAbort
+from bench.run.plan import Plan, PlannedSolve, PlannedStep, move_time
+from bench.run.procedure import SEED_MAX, Parameters, choice_list
 
 ALL_METHODS = ("pso", "so", "iso", "lm", "auto")
 
@@ -83,7 +83,7 @@ def revolution_step(segment: str, rate_deg_s: float) -> str:
 
 
 class Planner:
-    """A procedure's plan, built with the same step names as its run (``bench.plan``);
+    """A procedure's plan, built with the same step names as its run (``bench.run.plan``);
     it follows the table's angles so each move is planned from where the last ended."""
 
     def __init__(self) -> None:

@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from bench import procedure
-from bench.engine import RunContext
-from bench.plan import Plan
-from bench.procedure import Procedure
+from bench.run import procedure
+from bench.run.engine import RunContext
+from bench.run.plan import Plan
+from bench.run.procedure import Procedure
 from procedures.common import Planner, prepare_table
 
 

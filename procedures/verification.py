@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from bench import procedure
 from bench.calibration.params import apply
-from bench.certificates import APPLIED_KEY
-from bench.engine import RunContext, RunLookup
-from bench.plan import Plan
-from bench.procedure import Procedure, number_list
-from bench.verification_math import station_errors, station_name
+from bench.certification.builder import APPLIED_KEY
+from bench.reference.stations import station_errors, station_name
+from bench.run import procedure
+from bench.run.engine import RunContext, RunLookup
+from bench.run.plan import Plan
+from bench.run.procedure import Procedure, number_list
 from procedures.common import Planner, move_outer, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")

@@ -35,8 +35,8 @@ from reportlab.platypus import (
     TableStyle,
 )
 
-from bench import certificate_model as cm
-from bench.uncertainty import format_uncertainty
+from bench.certification import model as cm
+from bench.certification.uncertainty import format_uncertainty
 
 FONT, BOLD = "MagbenchSans", "MagbenchSans-Bold"
 MARGIN = 18 * mm
@@ -80,7 +80,7 @@ def _fmt(value: float | None, digits: int = 3) -> str:
 
 
 def u_decimals(U: float) -> int:
-    """Decimal places of U as the certificate quotes it (``bench.uncertainty``'s GUM
+    """Decimal places of U as the certificate quotes it (``bench.certification.uncertainty``'s GUM
     rounding: two significant digits), so an error is shown to the same place."""
     return max(0, -int(Decimal(format_uncertainty(U)).as_tuple().exponent))
 

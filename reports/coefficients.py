@@ -24,7 +24,7 @@ import struct
 from collections.abc import Sequence
 from typing import Any
 
-from bench.certificate_model import Certificate, Coefficients
+from bench.certification.model import Certificate, Coefficients
 
 COEFFICIENTS_SCHEMA_VERSION = 1
 PRECISION = "IEEE-754 binary64 values written with 9 significant digits (round-trips binary32)"

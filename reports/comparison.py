@@ -16,7 +16,7 @@ from bench.calibration.evaluation import (
 )
 from bench.calibration.objective import PaperObjective
 from bench.calibration.params import apply, pack
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 
 
 class Truth(Protocol):

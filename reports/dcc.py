@@ -24,7 +24,7 @@ from importlib import resources
 
 import xmlschema
 
-from bench.certificate_model import (
+from bench.certification.model import (
     COVERAGE_FACTOR,
     COVERAGE_PROBABILITY,
     UNITS,

@@ -6,7 +6,7 @@ Self-contained because a report is mailed, archived and printed: inline CSS, the
 as ``data:image/png;base64`` URIs, no script, no external resource.  Every text from the
 store is HTML-escaped (a message or an operator name may hold ``<``).  It only reads the
 store: what it shows is what the run recorded, recomputed with the core's own functions
-(the heading against the encoder is ``bench.survey``'s, as the procedure's).
+(the heading against the encoder is ``bench.reference.survey``'s, as the procedure's).
 """
 
 from __future__ import annotations
@@ -21,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from bench import __version__, survey
+from bench import __version__
 from bench.calibration.params import PARAM_NAMES
-from bench.samples import SampleSet
+from bench.reference import survey
+from bench.reference.samples import SampleSet
 from bench.store import Event, Measurement, Run, Store, StoredResult
 from reports import plots
 from reports.run_report import result_json, state_text

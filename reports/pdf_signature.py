@@ -6,7 +6,7 @@ the signed attributes) over the whole file.  B-T would add an RFC 3161 timestamp
 time-stamping authority, which needs the network: ``sign_pdf(..., timestamp_url=URL)``
 does it where one is reachable (``docs/integrity.md``).  Revocation is checked here, not by
 pyhanko: an approver revoked *after* signing (they left) still verifies, one revoked before,
-or for a compromised key, does not (``bench.keys.KeyStore.trust_at``).
+or for a compromised key, does not (``bench.integrity.keys.KeyStore.trust_at``).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ with warnings.catch_warnings():  # pyhanko imports DSA, which cryptography depre
     from pyhanko_certvalidator import ValidationContext
     from pyhanko_certvalidator.registry import SimpleCertificateStore
 
-from bench.keys import KeySigner
+from bench.integrity.keys import KeySigner
 
 # pyhanko logs a failed path validation with its traceback; the result says it in one line
 logging.getLogger("pyhanko").addHandler(logging.NullHandler())
@@ -80,7 +80,7 @@ class SignatureCheck:
         return self.signed and not self.problems
 
 
-# ``trust(certificate, at)`` → None or what is wrong (``bench.keys.KeyStore.trust_at``)
+# ``trust(certificate, at)`` → None or what is wrong (``bench.integrity.keys.KeyStore.trust_at``)
 Trust = Callable[[x509.Certificate, dt.datetime], str | None]
 
 

@@ -31,7 +31,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 from numpy.typing import ArrayLike, NDArray
 
-from bench.coverage import SECTIONS, field_directions, section_centres, visited_sections
+from bench.reference.coverage import SECTIONS, field_directions, section_centres, visited_sections
 
 Array = NDArray[np.float64]
 WIDTH_IN = 7.0
@@ -249,7 +249,8 @@ def convergence(histories: Mapping[str, ArrayLike]) -> bytes | None:
 def coverage(m: ArrayLike, sections: int = SECTIONS) -> bytes | None:
     """The raw field directions (about their mean) on an equal-area (Mollweide) map of
     the sphere, with the ``sections`` cells' centres: filled where the field went, hollow
-    where it did not (the count ``bench.coverage`` checks before a full-attitude solve)."""
+    where it did not (the count ``bench.reference.coverage`` checks before a full-attitude
+    solve)."""
     m = np.asarray(m, float)
     if len(m) < 2:
         return None

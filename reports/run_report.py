@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from bench.chain import ChainStatus
-from bench.decision import overall
+from bench.certification.decision import overall
+from bench.integrity.chain import ChainStatus
 from bench.store import Run, Store, StoredCertificate, StoredResult
 
 JSON_SCHEMA_VERSION = 1
@@ -141,8 +141,8 @@ def _reference(run: Run, stored: StoredResult) -> tuple[str | None, float | None
     run stored before runs recorded it, rebuilt from the run's configuration snapshot at
     its start date (UTC, or a day either side for the bench's local date).  Either is given
     only if it matches the result's field and dip; else (None, None) rather than a guess."""
-    from bench.engine import REFERENCE_USED
     from bench.geomag import resolve_reference
+    from bench.run.engine import REFERENCE_USED
 
     def same(total: Any, dip: Any) -> bool:
         return isinstance(total, int | float) and isinstance(dip, int | float) and \

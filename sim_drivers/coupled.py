@@ -32,7 +32,7 @@ from bench.calibration.evaluation import (
     without_constant_deg,
 )
 from bench.calibration.params import apply
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 from sim_drivers.datasets import (
     LAB_DIP_DEG,
     LAB_FIELD_UT,

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bench.samples import SampleSet
-from bench.verification_math import station_name
+from bench.reference.samples import SampleSet
+from bench.reference.stations import station_name
 from sim_drivers.physics import (
     STANDARD_GRAVITY,
     SensorErrors,

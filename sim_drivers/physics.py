@@ -3,7 +3,7 @@
 Earth frame is NED (x north, y east, z down); the field is given in the magnetic-north
 frame unless a declination is applied.  A tool attitude is (inclination θ, azimuth ψ,
 gravity toolface φ) and the body-to-Earth rotation is ``Rz(ψ)·Ry(θ)·Rz(φ)``: at φ = 0 the
-sensor x axis points to the high side, which is what ``bench.survey`` assumes.
+sensor x axis points to the high side, which is what ``bench.reference.survey`` assumes.
 """
 
 from __future__ import annotations

@@ -28,11 +28,11 @@ from cpu_check import (  # noqa: F401 (the CPU check's hooks and fixture, regist
     pytest_terminal_summary,
 )
 
-from bench import records as rec
+from bench.app.bench_factory import BenchHandles, open_bench, sim_operator
 from bench.app.runner import execute_on
-from bench.app.session import BenchHandles, open_bench, sim_operator
 from bench.config import BenchConfig, StoreConfig
-from bench.engine import RunSummary
+from bench.run import records as rec
+from bench.run.engine import RunSummary
 from bench.store import Store
 from procedures import get_procedure
 

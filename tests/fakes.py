@@ -39,9 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from bench.acquisition.pairing import AngleRecorder
 from bench.clock import Clock, LockstepClock
-from bench.engine import Devices
-from bench.pairing import AngleRecorder
 from bench.ports import (
     Axis,
     AxisStatus,
@@ -51,6 +50,7 @@ from bench.ports import (
     TurntableIdentity,
     TurntableStatus,
 )
+from bench.run.engine import Devices
 from drivers.sensor_sub import SensorCommandError
 from drivers.turntable_errors import (
     CommandRejected,

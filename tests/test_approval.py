@@ -22,7 +22,7 @@ from pypdf import PdfReader
 from bench.app import cli
 from bench.config import load_config
 from bench.errors import UserInputError
-from bench.keys import KeyStore
+from bench.integrity.keys import KeyStore
 from bench.store import Store
 from reports.pdf_signature import sign_pdf
 from tests.test_certificate import lab_runs, write_config

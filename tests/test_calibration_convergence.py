@@ -31,7 +31,7 @@ from bench.calibration.search import (
     polar_parts,
 )
 from bench.calibration.single_axis import detect
-from bench.samples import save_csv
+from bench.reference.samples import save_csv
 from sim_drivers.coupled import ONE_AXIS, SHAPES, case, coupled_sensor, shape_error
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 

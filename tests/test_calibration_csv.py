@@ -12,7 +12,7 @@ import pytest
 
 from bench.app import cli
 from bench.errors import UserInputError
-from bench.samples import load_csv, parse_cell, save_csv
+from bench.reference.samples import load_csv, parse_cell, save_csv
 from sim_drivers.datasets import full_attitude
 
 HEADER = "t_s,gx,gy,gz,mx,my,mz"

@@ -15,7 +15,7 @@ from bench.calibration import calibrate
 from bench.calibration.handedness import mirror_normal, resolve
 from bench.calibration.objective import PaperObjective
 from bench.calibration.params import pack
-from bench.samples import SampleSet, load_csv, save_csv
+from bench.reference.samples import SampleSet, load_csv, save_csv
 from reports.comparison import angle_error, noise_floor
 from sim_drivers.datasets import dual_axis_sweeps, full_attitude
 

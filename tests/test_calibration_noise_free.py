@@ -28,7 +28,7 @@ from bench.calibration.observability import assess
 from bench.calibration.params import pack
 from bench.calibration.reduced import plane_basis
 from bench.calibration.residuals import FieldResiduals
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 from sim_drivers.datasets import drilling_spin, full_attitude, single_axis_sweep
 from sim_drivers.physics import SensorErrors
 

@@ -13,7 +13,7 @@ from bench.calibration.params import apply, pack, unpack
 from bench.calibration.reduced import fit_planar
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.single_axis import detect
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 from reports.comparison import angle_error, noise_floor
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 from sim_drivers.physics import SensorErrors

@@ -13,7 +13,7 @@ from bench.calibration.evaluation import azimuth_error_deg, plane_heading_error_
 from bench.calibration.params import apply
 from bench.calibration.screening import GROSS_FRACTION, RESIDUAL_FACTOR, screen
 from bench.errors import UserInputError
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 from sim_drivers.physics import SensorErrors
 

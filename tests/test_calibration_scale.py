@@ -13,7 +13,7 @@ from bench.calibration.objective import PaperObjective
 from bench.calibration.params import pack
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.thermal import ThermalResiduals
-from bench.samples import load_csv, save_csv
+from bench.reference.samples import load_csv, save_csv
 from sim_drivers.datasets import full_attitude, thermal_drift
 
 
@@ -87,7 +87,7 @@ def test_large_data_path_gives_the_same_calibration(data, monkeypatch):
 
 
 def test_fast_and_exact_csv_readers_agree(tmp_path, data, monkeypatch):
-    from bench import samples as samples_module
+    from bench.reference import samples as samples_module
 
     path = tmp_path / "s.csv"
     save_csv(data.samples, path)

@@ -16,7 +16,7 @@ from bench.calibration.evaluation import azimuth_error_deg, rms
 from bench.calibration.params import apply
 from bench.calibration.thermal import MIN_SPAN_C
 from bench.errors import UserInputError
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 from sim_drivers.datasets import single_axis_sweep, thermal_drift
 from sim_drivers.physics import ThermalDrift
 

@@ -18,11 +18,11 @@ import pytest
 from pypdf import PdfReader
 
 from bench.app import cli
+from bench.app.bench_factory import open_bench, sim_operator
 from bench.app.runner import execute_on
-from bench.app.session import open_bench, sim_operator
-from bench.certificates import conformity_statement
+from bench.certification.builder import conformity_statement
+from bench.certification.decision import Rule
 from bench.config import load_config
-from bench.decision import Rule
 from bench.store import Store
 from procedures import get_procedure
 from reports.dcc import validate_dcc
@@ -224,7 +224,7 @@ def test_received_after_the_calibration_and_an_empty_customer_are_refused(
 
 
 def test_undecided_checks_give_no_conformity_and_recommend_a_survey() -> None:
-    from bench import certificate_model as cm
+    from bench.certification import model as cm
 
     checks = (cm.Check("inc 30 az 0", "total field", "nT", 20.0, 300.0, 280.0, "undecided"),
               cm.Check("inc 30 az 0", "inclination", "deg", 0.01, 0.1, 0.02, "pass"))
@@ -250,7 +250,7 @@ def stored_auto(**changes: Any) -> Any:
     """A stored auto result that may be certified, with ``changes``."""
     import dataclasses
 
-    from bench.store_schema import StoredResult
+    from bench.store.schema import StoredResult
 
     base = StoredResult(1, 1, "2026-12-16", "auto", "full", np.eye(3), np.zeros(3), 52.9,
                         53.9, {"field_error_rms_uT": 0.05},
@@ -270,7 +270,7 @@ def stored_auto(**changes: Any) -> Any:
 ])
 def test_a_calibration_that_cannot_be_certified_is_refused(changes: dict[str, Any],
                                                           words: str) -> None:
-    from bench.certificates import refuse_uncertifiable
+    from bench.certification.builder import refuse_uncertifiable
     from bench.errors import UserInputError
 
     refuse_uncertifiable("R-1", stored_auto())  # the unchanged one passes

@@ -1,4 +1,5 @@
-"""Sealed runs (bench.chain): every record of a run is chained as it is committed, the bench
+"""Sealed runs (bench.integrity.chain): every record of a run is chained as it is committed, the
+bench
 key seals the head at the end, and a forger with an SQLite client (triggers dropped) is
 caught, whether or not they recompute the chain; an interrupted run is unsealed, not
 tampered."""
@@ -21,7 +22,7 @@ from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
-from bench.chain import (
+from bench.integrity.chain import (
     GENESIS,
     ChainStatus,
     content_digest,
@@ -29,7 +30,7 @@ from bench.chain import (
     seal_message,
     verify_run,
 )
-from bench.keys import KeySigner, KeyStore
+from bench.integrity.keys import KeySigner, KeyStore
 from bench.store import RunRef, Store
 from tests.test_store import made_result, new_run, rows_of, write
 

@@ -20,7 +20,7 @@ import pytest
 
 from bench.app import cli
 from bench.calibration import lm as classical
-from bench.samples import SampleSet, save_csv
+from bench.reference.samples import SampleSet, save_csv
 from sim_drivers.datasets import full_attitude, single_axis_sweep, thermal_drift
 
 METRIC_KEYS = ("field_error_rms_uT", "field_error_max_uT", "dip_error_rms_deg")

@@ -1,4 +1,4 @@
-"""bench.clock_map against wrong stamps: one wild point must not move the fit.
+"""bench.acquisition.clock_map against wrong stamps: one wild point must not move the fit.
 
 A lower-envelope fit takes its line from the hull vertices, and the points at either end of
 the device-time range are always vertices: before the robust pre-filter a single frame
@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import clock_map
-from bench.clock_map import ClockMap, fit_clock, inliers
+from bench.acquisition import clock_map
+from bench.acquisition.clock_map import ClockMap, fit_clock, inliers
 
 
 def one_sided(n: int = 2000, rate: float = 0.02, seed: int = 0) -> np.ndarray:

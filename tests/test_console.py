@@ -15,11 +15,11 @@ from typing import Any
 import pytest
 from textual.widgets import Button, Input
 
-from bench import records as rec
 from bench.app.console.app import MagbenchConsole
-from bench.app.console.operator import AskScreen, CertificateScreen, ConfirmScreen
+from bench.app.console.dialogs import AskScreen, CertificateScreen, ConfirmScreen
 from bench.app.console.telemetry import POLL_S
 from bench.config import BenchConfig, StoreConfig, TurntableConfig
+from bench.run import records as rec
 from bench.store import Store
 
 FAST_SWEEP = {"magnet_positions": "1", "methods": "lm", "rate_deg_s": "30"}

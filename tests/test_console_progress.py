@@ -7,9 +7,9 @@ from __future__ import annotations
 import pytest
 from conftest import run
 
-from bench import records as rec
 from bench.app.console.progress import ProgressModel
-from bench.plan import Plan, PlannedSolve, PlannedStep, move_time
+from bench.run import records as rec
+from bench.run.plan import Plan, PlannedSolve, PlannedStep, move_time
 from procedures import get_procedure
 
 
@@ -123,8 +123,8 @@ def test_solver_progress_goes_out_per_method_and_a_stop_ends_the_solve(bench, st
     halfway through ends the run there, aborted, instead of after the last method."""
     import threading
 
+    from bench.app.bench_factory import sim_operator
     from bench.app.runner import execute_on
-    from bench.app.session import sim_operator
 
     stop = threading.Event()
     seen: list[rec.Progress] = []

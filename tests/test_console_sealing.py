@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from bench.chain import verify_run
-from bench.keys import KeyStore
+from bench.integrity.chain import verify_run
+from bench.integrity.keys import KeyStore
 from bench.store import Store
 from tests.test_console import (
     WHOLE_SWEEP,

@@ -16,13 +16,13 @@ from typing import Any
 
 from textual.widgets import Input
 
-from bench import records as rec
 from bench.app.console.app import MagbenchConsole
+from bench.app.console.dialogs import ConfirmScreen
 from bench.app.console.history import HistoryTable, ResultsView, render_results
-from bench.app.console.operator import ConfirmScreen
 from bench.app.console.progress import ProgressState
 from bench.config import BenchConfig, StoreConfig
 from bench.ports import Axis, AxisStatus, Sample, TurntableStatus
+from bench.run import records as rec
 
 NOW = 125.0  # the frozen bench clock
 SIZE = (80, 24)

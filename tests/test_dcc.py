@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.certificate_model import (
+from bench.certification.model import (
     CERTIFICATE_SCHEMA_VERSION,
     UNITS,
     Approval,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.decision import FAIL, GUARD_BAND, PASS, UNDECIDED, Rule, overall
+from bench.certification.decision import FAIL, GUARD_BAND, PASS, UNDECIDED, Rule, overall
 
 
 @pytest.mark.parametrize("error, U, verdict", [

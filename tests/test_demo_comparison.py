@@ -11,9 +11,9 @@ def test_the_demo_comparison_every_method_within_twice_lm_or_warned(tmp_path):
     """The demo's azimuth sweep (its default parameters: three revolutions with a magnet
     about, every method) on the lock-step bench: each method's heading against the
     encoder is within 2 × lm's, or the result is warned."""
+    from bench.app.bench_factory import open_bench, sim_operator
     from bench.app.demo import METHODS, _sweep_results
     from bench.app.runner import execute_on
-    from bench.app.session import open_bench, sim_operator
     from bench.config import BenchConfig, StoreConfig
     from bench.store import Store
     from procedures import get_procedure

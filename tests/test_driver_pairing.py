@@ -1,4 +1,5 @@
-"""bench.clock_map and bench.pairing: clock fits, unwrapping, and table angles per sample.
+"""bench.acquisition.clock_map and bench.acquisition.pairing: clock fits, unwrapping, and table
+angles per sample.
 
 The clock fits are checked on synthetic (device, host) pairs with one-sided latency and
 outliers.  The end-to-end tests run the simulated sub on a pty with a ``MotionModel`` as its
@@ -19,10 +20,10 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from bench.acquisition.clock_map import ClockMap, fit_clock, lower_hull
+from bench.acquisition.pairing import AngleRecorder, AngleTrack, pair, sub_clock_fit
 from bench.clock import WALL_CLOCK, Clock, LockstepClock
-from bench.clock_map import ClockMap, fit_clock, lower_hull
 from bench.geomag import ReferenceField
-from bench.pairing import AngleRecorder, AngleTrack, pair, sub_clock_fit
 from drivers.sensor_sub import Sample, SensorSub
 from sim_drivers.clock import SimClock, device_ticks
 from sim_drivers.motion import AxisId, Command, Mode, MotionModel

@@ -1,4 +1,4 @@
-"""The real engine (``bench.engine.run_procedure``) on in-process fakes of the ports
+"""The real engine (``bench.run.engine.run_procedure``) on in-process fakes of the ports
 (``tests/fakes.py``), in lock-step: how runs end, the retry prompt, the records, the stored
 verdict, the calibration lookup.  No sockets, no pty, no simulator: each run takes a
 fraction of a second and every count is exact.
@@ -22,21 +22,21 @@ from conftest import when_recorded
 from fakes import SUB_CLOCK0_S, TRUE_B, TRUE_K, FakeBench, acting, fake_bench
 from pydantic import Field
 
-from bench import procedure
-from bench import records as rec
-from bench.acquisition import Acquisition
+from bench.acquisition.loop import Acquisition
 from bench.app import runner
-from bench.app.operators import AutoOperator
+from bench.app.answerers import AutoOperator
 from bench.calibration.api import CalibrationResult
 from bench.calibration.observability import Observability
 from bench.clock import LockstepClock
 from bench.config import BenchConfig, Station
-from bench.engine import RunSummary, run_procedure
 from bench.errors import UserInputError
 from bench.geomag import ReferenceField
-from bench.operator import Operator
 from bench.ports import Axis, Direction, SensorStream, Turntable
-from bench.procedure import Procedure
+from bench.run import procedure
+from bench.run import records as rec
+from bench.run.engine import RunSummary, run_procedure
+from bench.run.operator import Operator
+from bench.run.procedure import Procedure
 from bench.store import Store
 from drivers.sensor_sub import SensorLinkLost, SensorTimeout
 from drivers.turntable_errors import DeviceFrozen, EStopActive
@@ -460,7 +460,7 @@ def test_a_run_leaves_no_thread_on_the_clock(store: Store) -> None:
 
 
 def test_outcomes_name_what_happened_not_the_exception_class() -> None:
-    from bench.engine import StepFailed, classify
+    from bench.run.engine import StepFailed, classify
     from drivers.turntable_errors import DeviceFault, MotionAborted
 
     outcomes = [classify(MotionAborted(Axis.OUTER, "in position", "stopped"))[1],

@@ -1,4 +1,5 @@
-"""The lab CA, the bench key and the approvers' keys (bench.keys, bench.app.key_commands)."""
+"""The lab CA, the bench key and the approvers' keys (bench.integrity.keys,
+bench.app.key_commands)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from bench.app import key_commands
 from bench.errors import UserInputError
-from bench.keys import KeyStore, validate_name
+from bench.integrity.keys import KeyStore, validate_name
 
 NOW = dt.datetime(2026, 12, 16, 10, 0, tzinfo=dt.UTC)
 CA_PW = "ca-secret-1"

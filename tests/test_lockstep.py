@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from conftest import run
 
-from bench.acquisition import Acquisition
-from bench.app.session import open_bench
+from bench.acquisition.loop import Acquisition
+from bench.acquisition.pairing import AngleRecorder
+from bench.app.bench_factory import open_bench
 from bench.config import BenchConfig, StoreConfig
-from bench.pairing import AngleRecorder
 from bench.store import Store
 from drivers.sensor_sub import SensorSub
 

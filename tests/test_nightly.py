@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 
-from bench.app import nightly_exec as ex
 from bench.app.cli import main
-from bench.app.nightly_case import CaseSpec, is_timing
-from bench.app.nightly_scenarios import DEFAULT_DIR, load_dir
+from bench.app.nightly import execution as ex
+from bench.app.nightly.case import CaseSpec, is_timing
+from bench.app.nightly.scenarios import DEFAULT_DIR, load_dir
 from bench.store import Store
-from bench.store_schema import TrendRow
+from bench.store.schema import TrendRow
 
 SHORT = """
 seed = 10
@@ -159,7 +159,7 @@ def test_a_dask_cluster_gives_the_figures_of_the_local_pool(night, scenarios, tm
     for cid, doc in cluster_docs.items():
         mine = {k: v["value"] for k, v in pool[cid]["figures"].items() if not is_timing(k)}
         theirs = {k: v["value"] for k, v in doc["figures"].items() if not is_timing(k)}
-        assert theirs == mine, cid  # exact: both run one BLAS thread (nightly_exec.CASE_ENV)
+        assert theirs == mine, cid  # exact: both run one BLAS thread (nightly.execution.CASE_ENV)
     assert "pso.azimuth_deg" in cluster_docs[CLEAN]["figures"]
 
 

@@ -1,4 +1,5 @@
-"""The nightly regression rule (bench.regression): median of the last 14 nights, at least 5,
+"""The nightly regression rule (bench.app.nightly.regression): median of the last 14 nights, at
+least 5,
 flagged beyond max(4 × 1.4826 × MAD, an absolute floor, 5 % relative) in the worse direction."""
 
 from __future__ import annotations
@@ -6,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.regression import IMPROVED, NO_BASELINE, OK, REGRESSION, judge
+from bench.app.nightly.regression import IMPROVED, NO_BASELINE, OK, REGRESSION, judge
 
 
 def scatter(n: int = 14, centre: float = 0.1, sigma: float = 0.002, seed: int = 3) -> list:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 from conftest import run
 
-from bench.app.nightly_case import _TruthTap
+from bench.app.nightly.case import _TruthTap
 
 OFF_THE_GRID_S = 0.317  # not a multiple of the 50 ms sample period: no stamp lines up by luck
 

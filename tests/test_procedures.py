@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from conftest import run, when_recorded
 
-from bench import survey
-from bench.app.operators import AutoOperator
-from bench.app.session import sim_operator, table_at_rest
+from bench.app.answerers import AutoOperator
+from bench.app.bench_factory import sim_operator, table_at_rest
 from bench.calibration.params import apply
 from bench.errors import DeviceUnavailable
+from bench.reference import survey
 from procedures.common import OUTER_ACCEL, move_time
 
 FAST = "rate_deg_s=30"  # a 12.5 s revolution instead of the paper's 60 s

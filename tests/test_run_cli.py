@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from bench.app.cli import main
-from bench.samples import load_csv
+from bench.reference.samples import load_csv
 from bench.store import Store
 
 REPO = Path(__file__).resolve().parents[1]  # not the working directory: pytest runs anywhere
@@ -199,7 +199,7 @@ def test_exit_codes_follow_the_status_and_the_verdict(tmp_path: Path) -> None:
 
 def test_a_run_on_a_bench_with_a_key_is_sealed_and_a_wrong_passphrase_runs_nothing(
         tmp_path: Path) -> None:
-    from bench.keys import KeyStore
+    from bench.integrity.keys import KeyStore
 
     KeyStore(tmp_path / "magbench-data" / "keys").init_lab("ca-secret", "Lab", "bench-7",
                                                           "bench-secret")

@@ -12,12 +12,12 @@ from typing import Any
 
 from conftest import when_recorded
 
-from bench import records as rec
+from bench.app.bench_factory import BenchHandles, sim_operator
 from bench.app.runner import execute_on
-from bench.app.session import BenchHandles, sim_operator
-from bench.engine import RunContext, RunSummary
 from bench.ports import Axis
-from bench.procedure import Procedure
+from bench.run import records as rec
+from bench.run.engine import RunContext, RunSummary
+from bench.run.procedure import Procedure
 from bench.store import Store
 from procedures import get_procedure
 from procedures.common import prepare_table

@@ -8,8 +8,8 @@ from __future__ import annotations
 import pytest
 from conftest import run
 
-from bench import records as rec
-from bench.plan import Plan
+from bench.run import records as rec
+from bench.run.plan import Plan
 
 # verification stations: a tilt and two outer moves (180°, then back to 0°)
 VERIFY = ("calibration=none", "tilts_deg=30", "azimuths_deg=180,0", "samples_per_station=1")

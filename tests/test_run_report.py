@@ -21,12 +21,12 @@ import pytest
 from conftest import run
 from PIL import Image
 
-from bench import survey
 from bench.app import cli
-from bench.app.session import open_bench
+from bench.app.bench_factory import open_bench
 from bench.config import BenchConfig, StoreConfig
-from bench.coverage import field_direction_coverage, visited_sections
-from bench.samples import SampleSet
+from bench.reference import survey
+from bench.reference.coverage import field_direction_coverage, visited_sections
+from bench.reference.samples import SampleSet
 from bench.store import Store
 from reports import plots
 from reports.html_report import completed_segments, render_run_report

@@ -16,10 +16,10 @@ import pytest
 from conftest import run, when_recorded
 from test_run_end import AtTheEnd
 
-from bench import records as rec
+from bench.app.bench_factory import BenchHandles
 from bench.app.cli import _raise_terminated
-from bench.app.session import BenchHandles
 from bench.errors import Terminated
+from bench.run import records as rec
 from bench.store import Store
 
 SWEEP = ("magnet_positions=1", "methods=lm", "rate_deg_s=6")  # one 60 s revolution

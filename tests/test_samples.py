@@ -1,4 +1,5 @@
-"""bench.samples: the samples CSV of ``magbench calibrate`` — reading it back exactly, and one
+"""bench.reference.samples: the samples CSV of ``magbench calibrate`` — reading it back exactly,
+and one
 clear UserInputError (naming the problem and the fix) for every kind of bad file.
 
 Bad files are written by hand from a small generated data set, so each case changes exactly
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from bench.errors import UserInputError
-from bench.samples import MIN_SAMPLES, REQUIRED, SampleSet, load_csv, save_csv
+from bench.reference.samples import MIN_SAMPLES, REQUIRED, SampleSet, load_csv, save_csv
 from sim_drivers.datasets import full_attitude, single_axis_sweep
 
 N = 40  # comfortably above MIN_SAMPLES

@@ -25,12 +25,12 @@ import pytest
 from conftest import run, when_recorded
 from pty_device import FakeDevice
 
-from bench.acquisition import Acquisition
-from bench.app.session import open_bench
+from bench.acquisition.loop import Acquisition
+from bench.acquisition.pairing import sub_clock_fit
+from bench.app.bench_factory import open_bench
 from bench.clock import LockstepClock
 from bench.config import BenchConfig, StoreConfig
 from bench.geomag import ReferenceField
-from bench.pairing import sub_clock_fit
 from bench.ports import Axis, Sample
 from bench.store import Store
 from drivers import sensor_frames as sf

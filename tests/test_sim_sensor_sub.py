@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 import serial
 
-from bench import survey
 from bench.clock import Clock, LockstepClock
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, ReferenceField, model_field
+from bench.reference import survey
 from sim_drivers import sensor_protocol as sp
 from sim_drivers.clock import SimClock
 from sim_drivers.physics import STANDARD_GRAVITY, SensorErrors, body_to_earth, rot_x, rot_z

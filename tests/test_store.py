@@ -29,7 +29,7 @@ from bench.calibration.api import CalibrationResult
 from bench.calibration.observability import Observability
 from bench.errors import UserInputError
 from bench.ports import Sample
-from bench.samples import SampleSet, load_csv
+from bench.reference.samples import SampleSet, load_csv
 from bench.store import (
     INTERRUPTED_OUTCOME,
     RunRef,

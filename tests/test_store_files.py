@@ -27,13 +27,13 @@ from conftest import run, when_recorded
 
 import bench.store as store_module
 from bench.app import cli
-from bench.app.session import table_at_rest
+from bench.app.bench_factory import table_at_rest
 from bench.errors import StoreWriteError, UserInputError
 from bench.ports import Sample
-from bench.records import RunEnded, RunStarted
-from bench.samples import load_csv
+from bench.reference.samples import load_csv
+from bench.run.records import RunEnded, RunStarted
+from bench.run.store_subscriber import StoreSubscriber, is_full
 from bench.store import FREE_SPACE_MARGIN_BYTES, RunRef, Store
-from bench.store_records import StoreSubscriber, is_full
 from sim_drivers.datasets import full_attitude
 
 REPO = Path(__file__).resolve().parents[1]

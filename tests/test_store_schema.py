@@ -1,4 +1,4 @@
-"""bench.store_schema: the version is recorded, migrations run in order inside one
+"""bench.store.schema: the version is recorded, migrations run in order inside one
 transaction, a newer store and another program's file are refused (and left untouched).
 
 The code knows one schema version; the migration path is tested by adding a v2 step here,
@@ -14,7 +14,7 @@ import pytest
 
 from bench.errors import UserInputError
 from bench.store import Store
-from bench.store_schema import (
+from bench.store.schema import (
     APPLICATION_ID,
     MIGRATIONS,
     SCHEMA_VERSION,

@@ -1,4 +1,4 @@
-"""bench.survey against hand-worked attitudes and round trips through sim_drivers.physics.
+"""bench.reference.survey against hand-worked attitudes and round trips through sim_drivers.physics.
 
 The hand-worked cases build body-axis vectors from the axis directions written out in NED,
 so they do not depend on ``body_to_earth``; the round trips then check that the survey
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import survey
+from bench.reference import survey
 from sim_drivers.physics import (
     STANDARD_GRAVITY,
     body_to_earth,

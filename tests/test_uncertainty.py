@@ -1,5 +1,6 @@
-"""The verification stations' uncertainty budget (``bench.uncertainty``) and the station
-arithmetic it shares with the verification pass (``bench.verification_math``).
+"""The verification stations' uncertainty budget (``bench.certification.uncertainty``) and the
+station
+arithmetic it shares with the verification pass (``bench.reference.stations``).
 
 Every data set is simulated and seeded: a full-attitude calibration (400 samples) of the
 simulator's default sub, then 12 stations (tilts 30/60/90°, outer 0/90/180/270°, 20 samples
@@ -11,14 +12,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import survey
-from bench import uncertainty as unc
 from bench.calibration import calibrate
 from bench.calibration.lm import calibrate_lm
 from bench.calibration.params import pack
+from bench.certification import uncertainty as unc
 from bench.errors import UserInputError
 from bench.geomag import ReferenceField
-from bench.verification_math import CHECKS, expected_attitude, station_errors
+from bench.reference import survey
+from bench.reference.stations import CHECKS, expected_attitude, station_errors
 from sim_drivers.datasets import full_attitude, single_axis_sweep, verification_stations
 from sim_drivers.physics import (
     STANDARD_GRAVITY,

@@ -20,12 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from bench.app.key_commands import KEY_ENV, lab_keys, lab_trust, read_passphrase
-from bench.certificate_model import Approval, Certificate, Integrity
-from bench.certificates import build_certificate, certificate_runs, run_integrity, today
-from bench.chain import Trust
+from bench.certification.builder import build_certificate, certificate_runs, run_integrity, today
+from bench.certification.model import Approval, Certificate, Integrity
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
-from bench.keys import Approver, KeyStore
+from bench.integrity.chain import Trust
+from bench.integrity.keys import Approver, KeyStore
 from bench.store import CertificateNumberTaken, Store, StoredCertificate
 from reports.certificate_pdf import certificate_pdf
 from reports.coefficients import coefficients_csv, coefficients_json

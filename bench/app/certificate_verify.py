@@ -25,11 +25,11 @@ from pypdf import PdfReader
 
 from bench.app.certificate_commands import APPROVED, integrity_name, replaced_by
 from bench.app.key_commands import lab_keys
-from bench.certificate_model import INTEGRITY_SCHEMA_VERSION
-from bench.chain import verify_run
+from bench.certification.model import INTEGRITY_SCHEMA_VERSION
 from bench.config import load_config
 from bench.errors import UserInputError
-from bench.keys import KeyStore
+from bench.integrity.chain import verify_run
+from bench.integrity.keys import KeyStore
 from bench.store import Store
 from reports.pdf_signature import check_pdf_signature
 

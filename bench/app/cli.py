@@ -24,7 +24,7 @@ from bench.app.key_commands import add_bench_key_options
 from bench.app.key_commands import add_parsers as add_key_parsers
 from bench.errors import DeviceUnavailable, StoreWriteError, Terminated, UserInputError
 from bench.ports import DeviceError
-from bench.procedure import SEED_MAX
+from bench.run.procedure import SEED_MAX
 
 EXIT_USAGE, EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_TERMINATED = 2, 4, 130, 143
 MAX_SPEED = 1000.0  # simulated seconds per wall second; beyond it the host cannot keep up
@@ -250,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from bench.calibration import calibrate
     from bench.geomag import resolve_reference
-    from bench.samples import load_csv
+    from bench.reference.samples import load_csv
 
     if args.json is not None and not args.json.parent.is_dir():
         raise UserInputError(f"--json {args.json}: folder {args.json.parent} does not exist; "
@@ -472,7 +472,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
-    from bench.app.nightly import run_nightly
+    from bench.app.nightly.campaign import run_nightly
 
     return run_nightly(args)
 

@@ -17,12 +17,12 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from bench.app.bench_factory import open_bench, sim_operator
 from bench.app.runner import ProgressPrinter, execute_on
-from bench.app.session import open_bench, sim_operator
 from bench.calibration.evaluation import parameter_errors
 from bench.config import BenchConfig, ReferenceConfig, StoreConfig
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, model_field
-from bench.keys import KeyStore
+from bench.integrity.keys import KeyStore
 from bench.store import Store
 from procedures import get_procedure
 from reports.comparison import compare, format_table, noise_floor, uncalibrated_row

@@ -1,5 +1,6 @@
 """``magbench keys init`` and ``magbench approvers add|list|revoke``: the lab CA, the bench key
-and the approvers' keys (``bench.keys``; the layout and the procedures are in docs/keys.md).
+and the approvers' keys (``bench.integrity.keys``; the layout and the procedures are in
+docs/keys.md).
 
 Two secrets are never the same one: the lab CA's passphrase (``--ca-passphrase-file`` or
 ``MAGBENCH_CA_PASSPHRASE``) and the passphrase of the key being created, the bench's or an
@@ -17,10 +18,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bench.chain import Trust
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
-from bench.keys import REVOCATION_REASONS, InitResult, KeySigner, KeyStore
+from bench.integrity.chain import Trust
+from bench.integrity.keys import REVOCATION_REASONS, InitResult, KeySigner, KeyStore
 
 KEY_ENV = "MAGBENCH_KEY_PASSPHRASE"
 CA_ENV = "MAGBENCH_CA_PASSPHRASE"

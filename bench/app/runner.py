@@ -19,10 +19,8 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from bench import records as rec
-from bench.app.key_commands import bench_sealer, keys_folder
-from bench.app.operators import TerminalOperator
-from bench.app.session import (
+from bench.app.answerers import TerminalOperator
+from bench.app.bench_factory import (
     SIM_SPEED,
     BenchHandles,
     connected_sensor,
@@ -31,11 +29,13 @@ from bench.app.session import (
     open_bench,
     sim_operator,
 )
-from bench.chain import Sealer
+from bench.app.key_commands import bench_sealer, keys_folder
 from bench.config import load_config
-from bench.engine import RunSummary, StopRequest, run_procedure
 from bench.errors import DeviceUnavailable, Terminated, UserInputError
+from bench.integrity.chain import Sealer
 from bench.ports import DeviceError, Turntable
+from bench.run import records as rec
+from bench.run.engine import RunSummary, StopRequest, run_procedure
 from bench.store import Store
 from procedures import get_procedure
 

@@ -45,7 +45,7 @@ from bench.calibration.search import (
 )
 from bench.calibration.thermal import Thermal
 from bench.errors import UserInputError
-from bench.samples import MIN_SAMPLES, SampleSet
+from bench.reference.samples import MIN_SAMPLES, SampleSet
 
 Array = NDArray[np.float64]
 METHODS = ("pso", "so", "iso", "lm", "auto")

@@ -24,7 +24,7 @@ from bench.calibration.optimizers.base import IterationCallback
 from bench.calibration.reduced import fit_planar
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.single_axis import SingleAxis, detect
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]

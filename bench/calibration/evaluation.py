@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from bench import survey
 from bench.calibration.reduced import plane_basis
+from bench.reference import survey
 
 Array = NDArray[np.float64]
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from bench import survey
 from bench.calibration.params import apply
+from bench.reference import survey
 
 Array = NDArray[np.float64]
 

@@ -18,7 +18,7 @@ exit 0.  Three gates, in order; each sample removed is reported with its time an
    ``disturbance.py``, which leaves it out of the fit as a disturbed stretch instead.
 
 Finite values outside the range are samples, not file errors: the CSV loader refuses only
-non-numeric, non-finite or overflowing cells (``bench.samples.parse_cell``).
+non-numeric, non-finite or overflowing cells (``bench.reference.samples.parse_cell``).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from bench.calibration.metrics import disturbed_stretches
 from bench.calibration.params import apply
 from bench.calibration.reduced import axial_field, fit_planar
 from bench.calibration.single_axis import detect
-from bench.samples import MIN_SAMPLES, SampleSet
+from bench.reference.samples import MIN_SAMPLES, SampleSet
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]

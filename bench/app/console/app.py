@@ -28,7 +28,14 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Button, ContentSwitcher, DataTable, Footer, RichLog, Static
 
-from bench import records as rec
+from bench.app.bench_factory import SIM_SPEED, BenchHandles, sim_operator
+from bench.app.console.bench_session import BenchSession
+from bench.app.console.dialogs import (
+    AskScreen,
+    CertificateScreen,
+    ConfirmScreen,
+    ConsoleOperator,
+)
 from bench.app.console.history import (
     HistoryTable,
     ResultsView,
@@ -38,22 +45,15 @@ from bench.app.console.history import (
 )
 from bench.app.console.launcher import LauncherForm
 from bench.app.console.live_plot import LivePlot, PlotFeed
-from bench.app.console.operator import (
-    AskScreen,
-    CertificateScreen,
-    ConfirmScreen,
-    ConsoleOperator,
-)
 from bench.app.console.progress import ProgressModel, ProgressPanel
-from bench.app.console.session import BenchSession
 from bench.app.console.status_panel import StatusPanel
 from bench.app.console.telemetry import Telemetry, sample_tap
 from bench.app.runner import execute_on
-from bench.app.session import SIM_SPEED, BenchHandles, sim_operator
-from bench.chain import Sealer
 from bench.config import BenchConfig
-from bench.engine import RunSummary
 from bench.errors import UserInputError
+from bench.integrity.chain import Sealer
+from bench.run import records as rec
+from bench.run.engine import RunSummary
 from bench.store import Store
 from procedures import registry
 

@@ -20,7 +20,7 @@ from textual.widgets import Input, Label, OptionList, Static
 from textual.widgets.option_list import Option
 
 from bench.errors import UserInputError
-from bench.procedure import ParameterInfo, Procedure
+from bench.run.procedure import ParameterInfo, Procedure
 
 
 def allowed_values(procedure: type[Procedure], name: str) -> tuple[str, ...]:

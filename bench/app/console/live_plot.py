@@ -12,7 +12,7 @@ from collections import deque
 
 from textual_plotext import PlotextPlot
 
-from bench import records as rec
+from bench.run import records as rec
 
 POINTS = 1200
 

@@ -36,8 +36,8 @@ from textual.app import ComposeResult
 from textual.containers import Horizontal
 from textual.widgets import ProgressBar, Static
 
-from bench import records as rec
-from bench.plan import Plan, PlannedSolve
+from bench.run import records as rec
+from bench.run.plan import Plan, PlannedSolve
 
 WORK = {"pso": 1.0, "iso": 1.0, "so": 2.0}  # objective calls per iteration, per member
 

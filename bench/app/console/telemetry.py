@@ -17,9 +17,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from bench import records as rec
 from bench.clock import HOST, Clock, ClockThread
 from bench.ports import Sample, TurntableStatus
+from bench.run import records as rec
 
 POLL_S = 0.2  # 5 Hz: the minimum refresh
 RATE_WINDOW_S = 2.0  # the frame rate is counted over this much clock time

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
-    from bench.samples import SampleSet
+    from bench.reference.samples import SampleSet
 
 Array = NDArray[np.float64]
 

@@ -16,8 +16,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from bench.plan import Plan
 from bench.ports import Sample
+from bench.run.plan import Plan
 
 if TYPE_CHECKING:
     from bench.calibration.api import CalibrationResult

@@ -43,7 +43,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bench import __version__
-from bench.chain import (
+from bench.errors import UserInputError
+from bench.integrity.chain import (
     COVERED_COLUMNS,
     GENESIS,
     WHOLLY_CHAINED,
@@ -54,10 +55,9 @@ from bench.chain import (
     record_digest,
     seal_message,
 )
-from bench.errors import UserInputError
 from bench.ports import Sample
-from bench.samples import SampleSet, save_csv
-from bench.store_schema import (
+from bench.reference.samples import SampleSet, save_csv
+from bench.store.schema import (
     RUN_STATUSES,
     SCHEMA_VERSION,
     AuditEntry,
@@ -345,7 +345,7 @@ class Store:
                                            _json_or_null(detail)))
         return int(cur.lastrowid)
 
-    # --- the run's digest chain (bench.chain) --------------------------------------------
+    # --- the run's digest chain (bench.integrity.chain) ---------------------------------------
     def _link(self, conn: sqlite3.Connection, run_id: int,
               covers: dict[str, tuple[int, int]]) -> tuple[int, str]:
         """Add the run's next chain record over the rows just written (same transaction);

@@ -15,8 +15,8 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from bench.app.bench_factory import SIM_SPEED, BenchHandles, open_bench
 from bench.app.console.telemetry import Telemetry, TelemetryPoller
-from bench.app.session import SIM_SPEED, BenchHandles, open_bench
 from bench.config import BenchConfig
 from bench.errors import DeviceUnavailable, UserInputError
 from bench.store import Store

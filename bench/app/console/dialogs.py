@@ -21,8 +21,8 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
 from textual.widgets import Button, Footer, Input, Label, Static
 
-from bench.app.operators import AutoOperator
-from bench.operator import OperatorAbort
+from bench.app.answerers import AutoOperator
+from bench.run.operator import OperatorAbort
 
 ABORT = "abort"
 CONFIRM_TEXT = ("Before the table moves: is the sub clamped, its cable free, and is "

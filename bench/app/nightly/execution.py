@@ -1,7 +1,7 @@
 """Where the cases run: a local process pool, or a Dask distributed cluster.
 
 Each case is independent (its own simulated bench in lock-step, its own temporary store)
-and runs in a process of its own (``nightly_worker``), on this machine or started by a Dask
+and runs in a process of its own (``worker``), on this machine or started by a Dask
 worker, so that a hung case can be killed; the coordinator only hands out ``CaseSpec``s and
 collects the result dicts.  A cluster's
 workers must run the same magbench (version and git sha) as the coordinator: figures from
@@ -27,10 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from bench import __version__
-from bench.app.nightly_case import CaseSpec, case_id
-from bench.app.nightly_scenarios import load
+from bench.app.nightly.case import CaseSpec, case_id
+from bench.app.nightly.scenarios import load
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 class InfrastructureError(Exception):
@@ -56,7 +56,7 @@ def worker_identity() -> tuple[str, str | None]:
 
 
 def run_local(specs: Sequence[CaseSpec], workers: int) -> Iterator[dict[str, Any]]:
-    """The cases, ``workers`` at a time, each in its own process (``nightly_worker``),
+    """The cases, ``workers`` at a time, each in its own process (``worker``),
     results as they finish.  A case still running ``HARD_GRACE`` after its timeout (the
     case's own watchdog stops it at a step boundary) is killed with its process group and
     reported as an error."""
@@ -88,7 +88,7 @@ def _run_in_process(spec: CaseSpec, live: set[subprocess.Popen[bytes]]) -> dict[
     work.mkdir(parents=True, exist_ok=True)
     result = work / f"{cid}.json"
     result.unlink(missing_ok=True)
-    argv = [sys.executable, "-m", "bench.app.nightly_worker",
+    argv = [sys.executable, "-m", "bench.app.nightly.worker",
             json.dumps(dataclasses.asdict(spec)), str(result)]
     with open(work / f"{cid}.log", "wb") as log:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,

@@ -1,4 +1,4 @@
-"""One nightly case in a process of its own: ``python -m bench.app.nightly_worker SPEC OUT``.
+"""One nightly case in a process of its own: ``python -m bench.app.nightly.worker SPEC OUT``.
 
 The local pool starts one of these per case, so that a case that hangs can be killed
 (its process group) at its timeout without taking a pool down, and every case starts from
@@ -12,8 +12,8 @@ import json
 import sys
 from pathlib import Path
 
-from bench.app.nightly_case import CaseSpec, run_case
-from bench.app.nightly_output import write_atomic
+from bench.app.nightly.case import CaseSpec, run_case
+from bench.app.nightly.output import write_atomic
 
 
 def main(argv: list[str]) -> int:

@@ -2,7 +2,8 @@
 arrive (as ``SampleBatch`` records, which the store commits at least every half second).
 
 A thread wakes every ``TICK_S`` of the run clock, takes what the sensor stream has queued,
-gives each sample the table angles at its own sample time (``bench.pairing``: both device
+gives each sample the table angles at its own sample time (``bench.acquisition.pairing``: both
+device
 clocks mapped to host time, angles interpolated between encoder polls) with the bound on
 that pairing's time error, labels it with the segment that was being recorded when it was
 sampled, and emits it.  A sample waits only until the encoder polls bracket it (tens of ms);
@@ -29,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from bench.acquisition.clock_map import ClockFit
+from bench.acquisition.pairing import AngleRecorder, pair, sub_clock_fit
 from bench.clock import CONSUMER, Clock, ClockThread
-from bench.clock_map import ClockFit
-from bench.pairing import AngleRecorder, pair, sub_clock_fit
 from bench.ports import DeviceError, Sample, SensorStream, StreamTimeout
 
 CLOCK_HISTORY = 2000  # samples kept for the sub's clock fit

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
-    from bench.samples import SampleSet
+    from bench.reference.samples import SampleSet
 
 Array = NDArray[np.float64]
 SECTIONS = 80  # sphere sections for the coverage check (as ArduPilot's calibrator)

@@ -7,7 +7,7 @@ stopped first, then the outcome is recorded.  A recoverable device error inside 
 pauses the run: the table is stopped and the operator chooses to retry the step or abort,
 so a fault never corrupts the data already taken.
 
-Everything the run produces leaves as run records (``bench.records``) to the subscribers:
+Everything the run produces leaves as run records (``bench.run.records``) to the subscribers:
 the store first (critical: a record it cannot keep ends the run), then the caller's (the
 CLI's progress, the console).  Procedures never see the store: they measure
 (``ctx.measure``; the engine computes each verdict from the limits and the run's verdict
@@ -29,15 +29,13 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from bench import __version__
-from bench import records as rec
-from bench.acquisition import Acquisition
-from bench.chain import Sealer
+from bench.acquisition.loop import Acquisition
+from bench.acquisition.pairing import AngleRecorder
 from bench.clock import Clock
 from bench.config import BenchConfig
 from bench.errors import StoreWriteError, Terminated, UserInputError
 from bench.geomag import ReferenceField
-from bench.operator import Operator, OperatorAbort
-from bench.pairing import AngleRecorder
+from bench.integrity.chain import Sealer
 from bench.ports import (
     FAULT,
     LINK,
@@ -50,10 +48,12 @@ from bench.ports import (
     Turntable,
     TurntableStatus,
 )
-from bench.procedure import Procedure
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
+from bench.run import records as rec
+from bench.run.operator import Operator, OperatorAbort
+from bench.run.procedure import Procedure
+from bench.run.store_subscriber import StoreSubscriber
 from bench.store import RunRef, Store
-from bench.store_records import StoreSubscriber
 
 if TYPE_CHECKING:
     from bench.calibration.api import CalibrationResult
@@ -388,7 +388,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     and so does a store whose disk has less than its margin free.  A store that stops
     taking the records (disk full) ends the run: the table is stopped, the run recorded
     failed as far as the store still can, and ``StoreWriteError`` raised (one line).
-    ``sealer`` (the bench key) seals the run's records when it ends (``bench.chain``).
+    ``sealer`` (the bench key) seals the run's records when it ends (``bench.integrity.chain``).
     """
     store.check_free_space()
     identities = describe(devices)

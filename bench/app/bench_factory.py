@@ -17,12 +17,12 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from bench.app.operators import AutoOperator
+from bench.acquisition.pairing import AngleRecorder
+from bench.app.answerers import AutoOperator
 from bench.clock import WALL_CLOCK, Clock, LockstepClock
 from bench.config import BenchConfig, SensorConfig, TurntableConfig
-from bench.engine import Devices
 from bench.errors import DeviceUnavailable, UserInputError
-from bench.pairing import AngleRecorder
+from bench.run.engine import Devices
 from drivers.modbus_link import Endpoint, LinkTiming
 from drivers.modbus_turntable import ModbusTurntable
 from drivers.sensor_sub import SensorError, SensorSub

@@ -15,7 +15,7 @@ way, and survey azimuths are magnetic.
 
 Everything broadcasts (``g``, ``B`` as ``(..., 3)``, the rest as ``(...)``), so the same
 function serves one station in ``procedures/verification.py``, all stations at once, and
-thousands of Monte Carlo draws (``bench.uncertainty``): one formula, not three copies.
+thousands of Monte Carlo draws (``bench.certification.uncertainty``): one formula, not three copies.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bench import survey
+from bench.reference import survey
 
 Array = NDArray[np.float64]
 

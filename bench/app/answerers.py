@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TextIO
 
-from bench.operator import OperatorAbort
+from bench.run.operator import OperatorAbort
 
 
 class TerminalOperator:

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 
 from bench import __version__
-from bench import records as rec
-from bench.app.nightly_scenarios import Check, Injection, NightlyScenario, load
+from bench.run import records as rec
+from bench.app.nightly.scenarios import Check, Injection, NightlyScenario, load
 from bench.app.runner import execute_on
-from bench.app.session import open_bench, sim_operator, table_at_rest
+from bench.app.bench_factory import open_bench, sim_operator, table_at_rest
 from bench.config import BenchConfig, StoreConfig
 from bench.store import Store
 

@@ -65,7 +65,7 @@ class InitResult:
 @dataclass(frozen=True)
 class KeySigner:
     """A private key loaded (its passphrase given) with its certificate: seals runs
-    (``bench.chain.Sealer``) and signs PDFs."""
+    (``bench.integrity.chain.Sealer``) and signs PDFs."""
 
     name: str  # the certificate's CN
     certificate: x509.Certificate

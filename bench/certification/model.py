@@ -1,6 +1,6 @@
 """What a calibration certificate says, as plain data (ISO/IEC 17025 §7.8).
 
-One ``Certificate`` is built from the store (``bench.certificates``) and rendered by
+One ``Certificate`` is built from the store (``bench.certification.builder``) and rendered by
 ``reports``: the PDF, the DCC XML and the coefficient files all read this object, so they
 cannot disagree.  ``to_dict`` is the canonical form that is stored with the certificate's
 number (and that the approval step signs).
@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from bench.decision import overall
+from bench.certification.decision import overall
 
 CERTIFICATE_SCHEMA_VERSION = 1
 INTEGRITY_SCHEMA_VERSION = 1
@@ -129,7 +129,7 @@ class RunIntegrity:
 
     role: str  # "as-left verification", "calibration", "as-found verification"
     run: str  # uid
-    state: str  # bench.chain.ChainStatus.describe()
+    state: str  # bench.integrity.chain.ChainStatus.describe()
     records: int
     head: str | None  # the sealed head's digest (None: unsealed)
     signer: str | None  # the bench that sealed it

@@ -18,18 +18,10 @@ from typing import Any
 import numpy as np
 
 from bench import __version__
-from bench import certificate_model as cm
 from bench.calibration.params import pack
-from bench.chain import Trust, verify_run
-from bench.config import BenchConfig
-from bench.decision import UNDECIDED, Rule
-from bench.engine import REFERENCE_USED
-from bench.errors import UserInputError
-from bench.geomag import ReferenceField
-from bench.samples import SampleSet
-from bench.store import Store
-from bench.store_schema import Measurement, Run, StoredResult
-from bench.uncertainty import (
+from bench.certification import model as cm
+from bench.certification.decision import UNDECIDED, Rule
+from bench.certification.uncertainty import (
     Budget,
     CalibrationData,
     ReferenceUncertainty,
@@ -37,7 +29,15 @@ from bench.uncertainty import (
     uncertainty_budget,
     wmm2025_uncertainty,
 )
-from bench.verification_math import station_name
+from bench.config import BenchConfig
+from bench.errors import UserInputError
+from bench.geomag import ReferenceField
+from bench.integrity.chain import Trust, verify_run
+from bench.reference.samples import SampleSet
+from bench.reference.stations import station_name
+from bench.run.engine import REFERENCE_USED
+from bench.store import Store
+from bench.store.schema import Measurement, Run, StoredResult
 
 VERIFICATION, CALIBRATION = "verification", "multi-position"
 APPLIED_KEY = "calibration_applied"  # the verification's log names its calibration
@@ -236,7 +236,7 @@ def verification_stations(store: Store, run: Run) -> list[Station]:
 
 def as_left_budget(store: Store, config: BenchConfig, verification: Run, calibration: Run,
                    auto: StoredResult) -> Budget:
-    """The uncertainty budget of the as-left stations (``bench.uncertainty``)."""
+    """The uncertainty budget of the as-left stations (``bench.certification.uncertainty``)."""
     reference = reference_of(verification)
     result = auto.to_result()
     data = CalibrationData.from_result(fitted_samples(store, calibration), result)

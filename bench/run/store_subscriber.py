@@ -18,9 +18,9 @@ import errno
 import sqlite3
 from typing import Any
 
-from bench import records as rec
-from bench.chain import Sealer
 from bench.errors import StoreWriteError, UserInputError
+from bench.integrity.chain import Sealer
+from bench.run import records as rec
 from bench.store import FREE_SPACE_MARGIN_BYTES, RunRef, SampleWriter, Store, StoreError
 
 WRITE_ERRORS = (OSError, sqlite3.Error, StoreError)

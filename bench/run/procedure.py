@@ -1,6 +1,6 @@
 """What a procedure is: a named, versioned script with declared parameters.
 
-Procedures are plain Python, step by step, over a ``RunContext`` (``bench.engine``); they
+Procedures are plain Python, step by step, over a ``RunContext`` (``bench.run.engine``); they
 never open a port or a database themselves.  A procedure's parameters are one pydantic
 model (``Parameters``): its fields, defaults, limits and descriptions are what ``--set``
 checks before anything moves, what the console's form offers and what
@@ -20,8 +20,8 @@ from bench.errors import UserInputError
 from bench.validation import did_you_mean, first_error
 
 if TYPE_CHECKING:
-    from bench.engine import RunContext, RunLookup
-    from bench.plan import Plan
+    from bench.run.engine import RunContext, RunLookup
+    from bench.run.plan import Plan
 
 
 SEED_MAX = 2**32 - 1  # the largest seed the CLI and the procedures accept
@@ -124,7 +124,7 @@ class Procedure(ABC):
 
     def plan(self, params: dict[str, Any], rate_hz: float) -> Plan | None:
         """The steps this run will take with their durations, and its methods, from the
-        parameters and the sensor's rate (``bench.plan``); None: no plan (the time left
+        parameters and the sensor's rate (``bench.run.plan``); None: no plan (the time left
         is then scaled from the time elapsed)."""
         return None
 

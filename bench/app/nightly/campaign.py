@@ -1,9 +1,9 @@
 """``magbench nightly``: every nightly scenario × seed on the simulated bench, unattended.
 
 The coordinator builds the cases, hands them to a local pool or a Dask cluster
-(``nightly_exec``), keeps each finished case's result in ``DIR/results/`` (so that
+(``execution``), keeps each finished case's result in ``DIR/results/`` (so that
 ``--resume DIR`` after a killed night runs only what is missing), then judges the figures
-against the history (``nightly_history``), appends tonight's trend rows and writes
+against the history (``history``), appends tonight's trend rows and writes
 ``junit.xml``, ``nightly.json`` and ``report.html``.
 
 Exit codes (the README's table): 0 all passed, 1 a failed check, 5 a regression and no
@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from bench import __version__
-from bench.app import nightly_exec as ex
-from bench.app.nightly_case import CaseSpec, case_id
-from bench.app.nightly_history import history, judge_cases, trend_rows
-from bench.app.nightly_output import junit_xml, nightly_json, write_atomic
-from bench.app.nightly_scenarios import DEFAULT_DIR, load_dir
+from bench.app.nightly import execution as ex
+from bench.app.nightly.case import CaseSpec, case_id
+from bench.app.nightly.history import history, judge_cases, trend_rows
+from bench.app.nightly.output import junit_xml, nightly_json, write_atomic
+from bench.app.nightly.scenarios import DEFAULT_DIR, load_dir
 from bench.config import load_config
 from bench.errors import UserInputError
 from bench.store import Store

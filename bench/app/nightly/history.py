@@ -1,6 +1,6 @@
 """Tonight's figures into the trend table, and each judged against its past nights.
 
-The rule itself is pure math in ``bench.regression``; here are the per-metric floors and the
+The rule itself is pure math in ``bench.app.nightly.regression``; here are the per-metric floors and the
 store.  Timings depend on the machine, so solver and CPU times get a wide absolute floor and
 a 50 % relative one; wall times (the machine's load) are kept but never judged.
 """
@@ -11,9 +11,9 @@ from collections.abc import Iterable
 from dataclasses import asdict
 from typing import Any
 
-from bench.regression import RELATIVE, Judgement, judge
+from bench.app.nightly.regression import RELATIVE, Judgement, judge
 from bench.store import Store
-from bench.store_schema import TrendRow
+from bench.store.schema import TrendRow
 
 # metric name (its last part) → (absolute floor, relative floor)
 FLOORS: dict[str, tuple[float, float]] = {

@@ -12,7 +12,7 @@ which procedure runs, what outcome is expected and which checks (with limits) ap
     frames = 5
     seq_offset = 7
     [[nightly.checks]]
-    metric = "auto.azimuth_vs_floor"                # a figure of the case (nightly_case)
+    metric = "auto.azimuth_vs_floor"                # a figure of the case (nightly.case)
     max = 1.5                                       # or min; a number or "tolerance.<key>"
 
 The rest of the file is an ordinary scenario (``sim_drivers/scenario.py``); its ``seed`` is
@@ -29,7 +29,7 @@ from typing import Any
 from bench.errors import UserInputError
 from procedures import get_procedure
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "sim_drivers" / "scenarios" / "nightly"
+DEFAULT_DIR = Path(__file__).resolve().parents[3] / "sim_drivers" / "scenarios" / "nightly"
 STATUSES = ("finished", "failed", "aborted")
 VERDICTS = ("pass", "fail", "none")
 _NIGHTLY = {"procedure", "summary", "parameters", "expect", "link", "inject", "checks"}

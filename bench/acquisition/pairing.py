@@ -4,7 +4,8 @@ The sub stamps samples with its clock; the turntable reports its encoder angles 
 (``UPTIME_MS``, read in the same register snapshot).  ``AngleRecorder`` polls the table in a
 thread and keeps (table time, outer unwrapped, inner) plus the host times around each read;
 ``pair`` maps each sample's time sub clock → host → table clock with two lower-envelope
-clock fits (``bench/clock_map.py``) and interpolates the recorded angles there.  The error
+clock fits (``bench/acquisition/clock_map.py``) and interpolates the recorded angles there.  The
+error
 budget behind ``PairedAngles.time_uncertainty_s`` is derived in ``docs/timing.md``.
 """
 
@@ -18,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from bench.acquisition.clock_map import ClockFit, ClockMap, fit_clock
 from bench.clock import HOST, WALL_CLOCK, Clock, ClockThread, next_multiple
-from bench.clock_map import ClockFit, ClockMap, fit_clock
 from bench.ports import Sample
 
 POLL_PERIOD_S = 0.02  # 50 Hz: the top of the turntable's documented 10–50 Hz

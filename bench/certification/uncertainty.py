@@ -4,7 +4,7 @@
 **Measurand.** At each as-left station, the sub's error in total field (nT), dip,
 inclination and azimuth (deg) against the *true* field and the *true* attitude: what a
 conformity statement is about.  The estimate is the verification's own error
-(``bench.verification_math.station_errors``) against the stated reference and the encoders.
+(``bench.reference.stations.station_errors``) against the stated reference and the encoders.
 
 **Budget** (standard uncertainties, combined in quadrature, ``U = k·u_c`` with k = 2):
 
@@ -64,8 +64,8 @@ from bench.calibration.residuals import FieldResiduals
 from bench.calibration.screening import screen
 from bench.errors import UserInputError
 from bench.geomag import ReferenceField
-from bench.samples import SampleSet
-from bench.verification_math import CHECKS, station_errors
+from bench.reference.samples import SampleSet
+from bench.reference.stations import CHECKS, station_errors
 
 Array = NDArray[np.float64]
 
