@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 from conftest import run, when_recorded
 
-import bench.store as store_module
+import bench.store.files as store_module
 from bench.app import cli
 from bench.app.bench_factory import table_at_rest
 from bench.errors import StoreWriteError, UserInputError
