@@ -33,8 +33,8 @@ from targets import target  # benchmarks/targets.py, beside this script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.integrity.chain import verify_run  # noqa: E402
 from bench.integrity.keys import KeyStore  # noqa: E402
+from bench.integrity.verification import verify_run  # noqa: E402
 from bench.ports import Sample  # noqa: E402
 from bench.store import Store  # noqa: E402
 

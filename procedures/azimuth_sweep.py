@@ -13,9 +13,8 @@ from typing import Any
 
 from pydantic import Field
 
-from bench.run.engine import RunContext
 from bench.run.plan import Plan
-from bench.run.procedure import Procedure
+from bench.run.procedure import Procedure, RunContext
 from procedures.common import (
     Planner,
     SolverParameters,

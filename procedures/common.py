@@ -14,10 +14,9 @@ from bench.errors import UserInputError
 from bench.ports import Axis
 from bench.reference.samples import SampleSet
 from bench.reference.survey import heading_vs_encoder_rms  # in the core: reports compute it too
-from bench.run.engine import RunContext
 from bench.run.operator import OperatorAbort
 from bench.run.plan import Plan, PlannedSolve, PlannedStep, move_time
-from bench.run.procedure import SEED_MAX, Parameters, choice_list
+from bench.run.procedure import SEED_MAX, Parameters, RunContext, choice_list
 
 ALL_METHODS = ("pso", "so", "iso", "lm", "auto")
 

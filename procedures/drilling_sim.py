@@ -10,9 +10,8 @@ from typing import Any
 from pydantic import Field
 
 from bench.ports import Axis
-from bench.run.engine import RunContext
 from bench.run.plan import Plan
-from bench.run.procedure import Procedure
+from bench.run.procedure import Procedure, RunContext
 from procedures.common import Planner, SolverParameters, compare_methods, prepare_table
 
 SPIN_ACCEL = 600.0  # deg/s²: 20 rad/s in about 2 s

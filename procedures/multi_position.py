@@ -11,14 +11,12 @@ from typing import Any
 from pydantic import Field
 
 from bench.calibration.observability import rotation_axis
-from bench.certification.builder import FITTED_SEGMENTS
 from bench.reference.coverage import (  # in the core: reports use it
     SECTIONS,
     field_direction_coverage,
 )
-from bench.run.engine import RunContext
 from bench.run.plan import Plan
-from bench.run.procedure import Procedure, number_list
+from bench.run.procedure import FITTED_SEGMENTS, Procedure, RunContext, number_list
 from procedures.common import (
     Methods,
     Planner,

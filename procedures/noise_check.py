@@ -11,9 +11,8 @@ import numpy as np
 from pydantic import Field
 
 from bench.run import procedure
-from bench.run.engine import RunContext
 from bench.run.plan import Plan
-from bench.run.procedure import Procedure
+from bench.run.procedure import Procedure, RunContext
 from procedures.common import Planner, prepare_table
 
 

@@ -13,12 +13,10 @@ import numpy as np
 from pydantic import Field
 
 from bench.calibration.params import apply
-from bench.certification.builder import APPLIED_KEY
 from bench.reference.stations import station_errors, station_name
 from bench.run import procedure
-from bench.run.engine import RunContext, RunLookup
 from bench.run.plan import Plan
-from bench.run.procedure import Procedure, number_list
+from bench.run.procedure import APPLIED_KEY, Procedure, RunContext, RunLookup, number_list
 from procedures.common import Planner, move_outer, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")

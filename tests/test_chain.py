@@ -28,9 +28,9 @@ from bench.integrity.chain import (
     content_digest,
     record_digest,
     seal_message,
-    verify_run,
 )
 from bench.integrity.keys import KeySigner, KeyStore
+from bench.integrity.verification import verify_run
 from bench.store import RunRef, Store
 from tests.test_store import made_result, new_run, rows_of, write
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from bench.integrity.chain import verify_run
 from bench.integrity.keys import KeyStore
+from bench.integrity.verification import verify_run
 from bench.store import Store
 from tests.test_console import (
     WHOLE_SWEEP,

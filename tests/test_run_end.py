@@ -16,8 +16,8 @@ from bench.app.bench_factory import BenchHandles, sim_operator
 from bench.app.runner import execute_on
 from bench.ports import Axis
 from bench.run import records as rec
-from bench.run.engine import RunContext, RunSummary
-from bench.run.procedure import Procedure
+from bench.run.engine import RunSummary
+from bench.run.procedure import Procedure, RunContext
 from bench.store import Store
 from procedures import get_procedure
 from procedures.common import prepare_table

@@ -28,8 +28,8 @@ from bench.app.key_commands import lab_keys
 from bench.certification.model import INTEGRITY_SCHEMA_VERSION
 from bench.config import load_config
 from bench.errors import UserInputError
-from bench.integrity.chain import verify_run
 from bench.integrity.keys import KeyStore
+from bench.integrity.verification import verify_run
 from bench.store import Store
 from reports.pdf_signature import check_pdf_signature
 

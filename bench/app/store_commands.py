@@ -15,7 +15,7 @@ from pathlib import Path
 from bench.app.key_commands import lab_trust
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
-from bench.integrity.chain import verify_run
+from bench.integrity.verification import verify_run
 
 
 def _store(config_path: Path | None, config: BenchConfig | None = None):

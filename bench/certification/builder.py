@@ -32,16 +32,16 @@ from bench.certification.uncertainty import (
 from bench.config import BenchConfig
 from bench.errors import UserInputError
 from bench.geomag import ReferenceField
-from bench.integrity.chain import Trust, verify_run
+from bench.integrity.chain import Trust
+from bench.integrity.verification import verify_run
 from bench.reference.samples import SampleSet
 from bench.reference.stations import station_name
 from bench.run.engine import REFERENCE_USED
+from bench.run.procedure import APPLIED_KEY, FITTED_SEGMENTS
 from bench.store import Store
 from bench.store.schema import Measurement, Run, StoredResult
 
 VERIFICATION, CALIBRATION = "verification", "multi-position"
-APPLIED_KEY = "calibration_applied"  # the verification's log names its calibration
-FITTED_SEGMENTS = "fitted_segments"  # the calibration's log names the segments it fitted
 CHECK_QUANTITIES = {"total field error": "total field", "dip error": "dip",
                     "inclination error": "inclination", "azimuth error": "azimuth"}
 

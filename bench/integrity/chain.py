@@ -21,15 +21,12 @@ import json
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 from cryptography import x509
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.asymmetric import ec
-
-if TYPE_CHECKING:
-    from bench.store import RunKey, Store
 
 CHAIN_FORMAT = "magbench-chain/1"
 GENESIS = "0" * 64  # the "previous digest" of a run's first record
@@ -169,55 +166,6 @@ class ChainStatus:
         return f"unsealed ({why}), chain verified up to record {self.verified}"
 
 
-def verify_run(store: Store, run: RunKey, trust: Trust | None = None) -> ChainStatus:
-    """Recompute a run's chain from its stored rows and check its seal."""
-    found = store.get_run(run)
-    records = store.chain_records(found)
-    status = found.status
-    if not records:
-        return ChainStatus("none" if store.predates_chains(found) else "tampered", 0, 0,
-                           status, problem="the run's chain is missing")
-    previous, verified = GENESIS, 0
-    for i, r in enumerate(records, start=1):
-        if r.n != i:
-            return ChainStatus("tampered", len(records), verified, status,
-                               problem=f"record {i} is missing")
-        if store.chained_content(found, r.covers) != r.content_sha256:
-            return ChainStatus("tampered", len(records), verified, status,
-                               problem=f"its rows ({_covers_text(r.covers)}) are not the "
-                                       "rows its digest was made of")
-        if record_digest(previous, r.n, r.content_sha256) != r.digest:
-            return ChainStatus("tampered", len(records), verified, status,
-                               problem="its digest does not follow from the record before")
-        previous, verified = r.digest, i
-    stray = store.unchained_rows(found, records)
-    if stray:
-        return ChainStatus("tampered", len(records), verified, status,
-                           problem="rows in no record of the chain: " + ", ".join(
-                               f"{n} {table}" for table, n in stray.items()))
-    seal = store.seal(found)
-    if seal is None:
-        return ChainStatus("unsealed", len(records), verified, status, head=previous)
-    problem = check_seal(seal, len(records), previous)
-    if problem is not None:
-        # a seal over fewer records: those after it were added; over more: the last were
-        # removed; over as many with another head: the chain was recomputed after an edit
-        at = min(seal.n, len(records)) - (seal.n == len(records))
-        return ChainStatus("tampered", len(records), max(at, 0), status, seal.signer,
-                           problem, head=previous)
-    if trust is None:
-        return ChainStatus("sealed", len(records), verified, status, seal.signer, None, None,
-                           previous)
-    cert = x509.load_pem_x509_certificate(seal.certificate_pem.encode())
-    untrusted = trust(cert, seal.sealed_at)
-    if untrusted is not None:
-        return ChainStatus("untrusted", len(records), verified, status, seal.signer,
-                           f"the seal's certificate ({seal.signer}): {untrusted}", False,
-                           previous)
-    return ChainStatus("sealed", len(records), verified, status, seal.signer, None, True,
-                       previous)
-
-
 def check_seal(seal: Seal, records: int, head: str) -> str | None:
     """None when ``seal`` signs this chain's head, else what is wrong."""
     if seal.n != records or seal.head != head:
@@ -234,8 +182,3 @@ def check_seal(seal: Seal, records: int, head: str) -> str | None:
     except (ValueError, InvalidSignature):
         return "the seal's signature does not verify"
     return None
-
-
-def _covers_text(covers: dict[str, list[int]]) -> str:
-    return ", ".join(f"{name} {a}" + (f"–{b}" if b != a else "")
-                     for name, (a, b) in covers.items())

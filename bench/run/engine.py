@@ -51,7 +51,7 @@ from bench.ports import (
 from bench.reference.samples import SampleSet
 from bench.run import records as rec
 from bench.run.operator import Operator, OperatorAbort
-from bench.run.procedure import Procedure
+from bench.run.procedure import CALIBRATION_PROCEDURE, Calibration, Procedure
 from bench.run.store_subscriber import StoreSubscriber
 from bench.store import RunRef, Store
 
@@ -60,7 +60,6 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 MAX_ATTEMPTS = 3
-CALIBRATION_PROCEDURE = "multi-position"  # whose auto result is a sub's calibration
 
 
 REFERENCE_USED = "reference_used"  # the run's bench_config key for the resolved reference
@@ -111,16 +110,6 @@ class RunSummary:
     results: dict[str, Any] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class Calibration:
-    """A sub's calibration as a verification uses it."""
-
-    run: str  # uid of the run that produced it
-    K: np.ndarray
-    b: np.ndarray
-    sensor_serial: str | None
-
-
 def classify(exc: BaseException, stop_requested: bool = False) -> tuple[str, str]:
     """(status, outcome) for an exception that ended a run."""
     name = type(exc).__name__
@@ -155,8 +144,8 @@ def run_verdict(verdicts: Sequence[str], status: str) -> str:
     return "pass" if verdicts and status == "finished" else "none"
 
 
-class RunLookup:
-    """What a procedure may look up in the store, before and during its run."""
+class StoreLookup:
+    """``RunLookup`` over the store: what a procedure may look up, before and during its run."""
 
     def __init__(self, store: Store, sensor_serial: str | None) -> None:
         self.store, self.sensor_serial = store, sensor_serial
@@ -187,7 +176,7 @@ class RunLookup:
                            _sensor_serial(found.devices))
 
 
-class RunContext:
+class EngineContext:
     """What a procedure sees: the devices' ports, the operator, the reference, the
     tolerances, and the run's record.  It never sees the console or the database."""
 
@@ -207,7 +196,7 @@ class RunContext:
         self.results: dict[str, Any] = {}
         self.stop = stop  # set by a console's abort button
         self._bus, self._store_sub, self._store = bus, store_sub, store_sub.store
-        self._lookup = RunLookup(store_sub.store, sensor_serial)
+        self._lookup = StoreLookup(store_sub.store, sensor_serial)
         self.verdicts: list[str] = []
 
     def _emit(self, cls: type[rec.Record], **fields: Any) -> None:
@@ -249,7 +238,7 @@ class RunContext:
 
     # --- looking things up -------------------------------------------------------------
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
-        """See ``RunLookup.find_calibration``."""
+        """See ``bench.run.procedure.RunLookup.find_calibration``."""
         return self._lookup.find_calibration(sensor, run)
 
     # --- operator ----------------------------------------------------------------------
@@ -323,7 +312,7 @@ def _sensor_serial(devices: Mapping[str, Any]) -> str | None:
     return sensor.get("serial")
 
 
-def safe_stop(turntable: Turntable | None, ctx: RunContext | None = None) -> bool:
+def safe_stop(turntable: Turntable | None, ctx: EngineContext | None = None) -> bool:
     """Stop all motion and wait until the device reports both axes at rest (on the run's
     clock, bounded by the deceleration the device reports); True if it did.  Best effort:
     a lost link can be neither stopped nor waited on (the device watchdog stops the table
@@ -349,7 +338,7 @@ def stop_timeout(status: TurntableStatus) -> float:
     return 1.5 * decel + 10.0
 
 
-def _publish_plan(ctx: RunContext, procedure: Procedure, params: Mapping[str, Any],
+def _publish_plan(ctx: EngineContext, procedure: Procedure, params: Mapping[str, Any],
                   rate_hz: float) -> None:
     """The procedure's plan as a record; a plan that cannot be made is a warning, not a
     failed run (it only feeds the time left)."""
@@ -392,7 +381,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     """
     store.check_free_space()
     identities = describe(devices)
-    procedure.preflight(RunLookup(store, identities["sensor"]["serial"]), dict(params))
+    procedure.preflight(StoreLookup(store, identities["sensor"]["serial"]), dict(params))
     operator_name = operator_name or getpass.getuser()
     station = config.station.name
     store_sub = StoreSubscriber(store, sealer)
@@ -407,7 +396,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
         bus.subscribe(subscriber)
     clock = devices.clock
     acquisition = Acquisition(devices.sensor, devices.recorder, devices.rate_hz, clock)
-    ctx = RunContext(run, bus, store_sub, devices, acquisition, operator, config, reference,
+    ctx = EngineContext(run, bus, store_sub, devices, acquisition, operator, config, reference,
                      params, identities["sensor"]["serial"],
                      stop if stop is not None else StopRequest())
     status, outcome = "finished", "completed"

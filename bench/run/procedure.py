@@ -9,10 +9,11 @@ checks before anything moves, what the console's form offers and what
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar, get_args, get_origin
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol, TypeVar, get_args, get_origin
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
@@ -20,8 +21,94 @@ from bench.errors import UserInputError
 from bench.validation import did_you_mean, first_error
 
 if TYPE_CHECKING:
-    from bench.run.engine import RunContext, RunLookup
+    import threading
+    from collections.abc import Callable, Mapping
+
+    import numpy as np
+
+    from bench.acquisition.loop import Acquisition
+    from bench.calibration.api import CalibrationResult
+    from bench.config import BenchConfig
+    from bench.geomag import ReferenceField
+    from bench.ports import Sample, Turntable
+    from bench.reference.samples import SampleSet
     from bench.run.plan import Plan
+
+T = TypeVar("T")
+CALIBRATION_PROCEDURE = "multi-position"  # whose auto result is a sub's calibration
+# keys of a log line's data that the certificate reads back: the verification names the
+# calibration it applied, the calibration the segments it fitted
+APPLIED_KEY = "calibration_applied"
+FITTED_SEGMENTS = "fitted_segments"
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A sub's calibration as a verification applies it (``RunLookup.find_calibration``)."""
+
+    run: str  # uid of the run that produced it
+    K: np.ndarray
+    b: np.ndarray
+    sensor_serial: str | None
+
+
+class RunLookup(Protocol):
+    """What a procedure may look up before its run starts (``Procedure.preflight``)."""
+
+    sensor_serial: str | None  # the sub on the bench
+
+    def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
+        """The ``auto`` calibration of the sub with serial ``sensor``: from ``run`` if
+        given (it must be that sub's), else its latest finished multi-position run."""
+        ...
+
+
+class RunContext(RunLookup, Protocol):
+    """What a procedure sees during its run: the devices' ports, the operator, the
+    reference, the tolerances and the run's record; never the engine, the console or the
+    store (``bench.run.engine.EngineContext`` implements it)."""
+
+    turntable: Turntable
+    acquisition: Acquisition
+    config: BenchConfig
+    reference: ReferenceField
+    params: dict[str, Any]
+    results: dict[str, Any]  # the methods' results, for the procedure's own summary
+    stop: threading.Event  # set by a console's abort button
+
+    def log(self, message: str, fraction: float | None = None, kind: str = "info",
+            data: Mapping[str, Any] | None = None) -> None: ...
+
+    def progress(self, message: str, fraction: float | None, method: str | None = None,
+                 method_fraction: float | None = None) -> None: ...
+
+    def device_event(self, device: str, message: str, **data: Any) -> None: ...
+
+    def timeout(self, device_seconds: float, margin: float = 1.5) -> float: ...
+
+    def measure(self, name: str, value: float, unit: str, low: float | None = None,
+                high: float | None = None, station: str | None = None) -> str:
+        """Record a measured value with its limits; returns the verdict (pass/fail)."""
+        ...
+
+    def record_result(self, result: CalibrationResult) -> None: ...
+
+    def prompt(self, message: str, kind: str = "info", **data: Any) -> None: ...
+
+    def choose(self, message: str, options: Sequence[str], kind: str = "choose",
+               **data: Any) -> str: ...
+
+    def step(self, name: str, action: Callable[[], T], fraction: float | None = None) -> T:
+        """Run one step; a recoverable device error pauses the run and asks the operator."""
+        ...
+
+    def recording(self, segment: str) -> contextlib.AbstractContextManager[None]:
+        """Samples that arrive inside the block are labelled ``segment``."""
+        ...
+
+    def samples(self, segments: Sequence[str] | None = None) -> SampleSet: ...
+
+    def sample_records(self, segments: Sequence[str] | None = None) -> list[Sample]: ...
 
 
 SEED_MAX = 2**32 - 1  # the largest seed the CLI and the procedures accept
