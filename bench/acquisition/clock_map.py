@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bench.reference.robust import MAD_TO_SIGMA
+
 WINDOW_S = 120.0  # host seconds of observations kept: long enough to pin the rate
 MAX_POINTS = 50_000
 _RESOLUTION_RANK = 10  # residual rank used for the envelope-resolution estimate
@@ -144,7 +146,7 @@ def inliers(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     slope = float(np.median((yr[h:2 * h] - yr[:h]) / (xr[h:2 * h] - xr[:h])))
     r = yr - slope * xr
     dev = np.abs(r - np.median(r))
-    limit = max(OUTLIER_MADS * 1.4826 * float(np.median(dev)), OUTLIER_FLOOR_S)
+    limit = max(OUTLIER_MADS * MAD_TO_SIGMA * float(np.median(dev)), OUTLIER_FLOOR_S)
     keep = dev <= limit
     return keep if keep.sum() >= 2 else np.ones(n, bool)
 

@@ -24,6 +24,7 @@ from bench.calibration.optimizers.base import IterationCallback
 from bench.calibration.reduced import fit_planar
 from bench.calibration.residuals import FieldResiduals
 from bench.calibration.single_axis import SingleAxis, detect
+from bench.reference.robust import robust_scale
 from bench.reference.samples import SampleSet
 
 Array = NDArray[np.float64]
@@ -112,7 +113,7 @@ def reweighted(fit: FitFn, samples: SampleSet, notes: list[str], passes: int = 3
 def noise(r: Array, flagged: Mask) -> float:
     """Robust spread (1.4826 × MAD, µT) of a residual channel on the samples kept."""
     kept = r[~flagged]
-    return 1.4826 * float(np.median(np.abs(kept - np.median(kept))))
+    return robust_scale(kept)
 
 
 def _local_fit_ok(fit: classical.LMFit, residuals: FieldResiduals) -> bool:

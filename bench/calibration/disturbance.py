@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from bench.reference.robust import robust_scale
+
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
 SIGMAS = 5.0
@@ -20,7 +22,7 @@ MIN_FLAGGED = 3
 
 def robust_z(r: Array, floor: float = 1e-3) -> Array:
     centre = np.median(r)
-    sigma = max(1.4826 * float(np.median(np.abs(r - centre))), floor)
+    sigma = max(robust_scale(r, centre), floor)
     return np.abs(r - centre) / sigma
 
 

@@ -17,6 +17,7 @@ from scipy.optimize import least_squares
 from bench.calibration.ellipsoid import EllipsoidFitError, initial_guess
 from bench.calibration.params import pack
 from bench.calibration.residuals import FieldResiduals
+from bench.reference import robust
 
 Array = NDArray[np.float64]
 ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
@@ -73,7 +74,7 @@ def calibrate_lm(g: Array, m: Array, field_uT: float, dip_deg: float, loss: str 
 
 def robust_scale(r: Array, floor: float = 0.01) -> float:
     """2.5 × the MAD-estimated noise (µT): residuals beyond it count as disturbed."""
-    sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    sigma = robust.robust_scale(r)
     return 2.5 * max(sigma, floor)
 
 

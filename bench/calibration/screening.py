@@ -34,6 +34,7 @@ from bench.calibration.metrics import disturbed_stretches
 from bench.calibration.params import apply
 from bench.calibration.reduced import axial_field, fit_planar
 from bench.calibration.single_axis import detect
+from bench.reference.robust import robust_scale
 from bench.reference.samples import MIN_SAMPLES, SampleSet
 
 Array = NDArray[np.float64]
@@ -144,7 +145,7 @@ def _residual_gate(g: Array, m: Array, kept: Mask, field_uT: float, dip_deg: flo
         gross = np.zeros(len(m), bool)
         for r in channels:
             centre = np.median(r[~flagged])
-            spread = 1.4826 * float(np.median(np.abs(r[~flagged] - centre)))
+            spread = robust_scale(r[~flagged], centre)
             threshold = max(RESIDUAL_FACTOR * spread, GROSS_FRACTION * field_uT)
             gross |= np.abs(r - centre) > threshold
         new = kept & gross

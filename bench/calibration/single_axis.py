@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bench.calibration.numerics import canonical_sign
+from bench.reference.robust import robust_scale
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
@@ -75,7 +76,7 @@ def raw_plane(m: Array, weights: Array | None = None) -> RawPlane | None:
         centred = m[inliers] - centre
         w, V = np.linalg.eigh(centred.T @ centred / inliers.sum())
         offset = (m - centre) @ V[:, 0]
-        thickness = 1.4826 * float(np.median(np.abs(offset[inliers])))
+        thickness = robust_scale(offset[inliers], 0.0)
         inliers = use & (np.abs(offset) <= 5.0 * max(thickness, 1e-9))
     width = float(np.sqrt(max(w[2], 0.0)))
     if width <= 0 or thickness / width >= PLANAR_RATIO:

@@ -13,11 +13,11 @@ import math
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
+from bench.reference.robust import MAD_TO_SIGMA
 
 WINDOW = 14
 MIN_NIGHTS = 5
 K_MAD = 4.0
-MAD_TO_SIGMA = 1.4826  # MAD of a normal distribution × this = its standard deviation
 RELATIVE = 0.05
 
 NO_BASELINE, OK, REGRESSION, IMPROVED = "no baseline", "ok", "regression", "improved"
