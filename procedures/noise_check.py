@@ -10,10 +10,9 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from bench import procedure
-from bench.engine import RunContext
-from bench.plan import Plan
-from bench.procedure import Procedure
+from bench.run import procedure
+from bench.run.plan import Plan
+from bench.run.procedure import Procedure, RunContext
 from procedures.common import Planner, prepare_table
 
 
