@@ -86,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.population < 4 or args.iterations < 1:
         parser.error("--seeds must be at least 1, --population 4 and --iterations 1")
+    folder = args.out.resolve().parent
+    if not folder.is_dir():  # said before minutes of runs, not after them
+        parser.error(f"--out: the folder {folder} does not exist; create it or choose another")
     start = time.monotonic()
     plan = Plan(seeds=args.seeds, population=args.population, iterations=args.iterations)
     experiments = run_experiments(plan, args.keep)
