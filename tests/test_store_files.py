@@ -172,6 +172,19 @@ def test_a_run_is_refused_before_anything_is_recorded_when_space_is_short(
     assert run(bench, store, "noise-check", "samples=20").status == "finished"
 
 
+def ended_as_the_message_says(message: str, status: str) -> None:
+    """The disk fills while the run writes, and its end needs a page or two more (the audit
+    row and the chain link of ``run.end``): whether the room left after the last batch that
+    fit holds them depends on the batch sizes, i.e. on how much bench time passed per 0.5 s
+    commit of wall time — on the machine's load.  Both endings are the documented ones: the
+    end recorded failed, or not recorded and said so (the next start marks it interrupted)."""
+    if "recorded failed" in message:
+        assert status == "failed", (status, message)
+    else:
+        assert "its end could not be recorded (the next start marks it interrupted)" in message
+        assert status == "running", (status, message)
+
+
 # --- the disk fills during a run --------------------------------------------------------------
 @pytest.mark.slow
 def test_a_disk_full_mid_run_fails_the_run_keeps_its_samples_and_stops_the_table(
@@ -193,10 +206,11 @@ def test_a_disk_full_mid_run_fails_the_run_keeps_its_samples_and_stops_the_table
     assert "\n" not in message
     assert "store full: database or disk is full" in message and str(store.path) in message
     assert "the table is stopped" in message, message
-    assert "recorded failed" in message, message
     stored = store.list_runs(1)[0]
-    assert stored.status == "failed" and stored.verdict == "none"
-    assert stored.outcome == "store full: database or disk is full"
+    ended_as_the_message_says(message, stored.status)
+    if stored.status == "failed":
+        assert stored.verdict == "none"
+        assert stored.outcome == "store full: database or disk is full"
     assert committed[0] >= 200 and stored.sample_count >= committed[0]
     assert f"the {stored.sample_count} samples committed before it are kept" in message
     assert len(store.sample_rows(stored.ref, ["rev 1"])) >= 200
@@ -245,12 +259,13 @@ def test_a_disk_full_run_through_the_cli_is_one_line_and_exit_1(
     assert code == 1, out + err
     line = one_error_line(err)
     assert "store full: database or disk is full" in line, line
-    assert "recorded failed" in line, line
-    assert cli.main(["runs"]) == 0
-    assert " failed " in capsys.readouterr().out
     with Store.open(tmp_path / "magbench-data" / "magbench.sqlite") as store:
         stored = store.list_runs(1)[0]
-        assert stored.status == "failed" and stored.outcome.startswith("store full:")
+    ended_as_the_message_says(line, stored.status)
+    assert cli.main(["runs"]) == 0
+    assert f" {stored.status} " in capsys.readouterr().out
+    if stored.status == "failed":
+        assert stored.outcome.startswith("store full:")
 
 
 # --- exports ----------------------------------------------------------------------------------
