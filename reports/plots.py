@@ -162,6 +162,8 @@ def field_error(t_s: ArrayLike, m: ArrayLike, fits: Sequence[Fit], field_uT: flo
         if limit_uT is not None:
             for s in (-1, 1):
                 ax.axhline(s * limit_uT, color="k", lw=0.7, ls=":")
+            low, high = ax.get_ylim()  # both tolerance lines in view, not clipped at a frame
+            ax.set_ylim(min(low, -1.15 * limit_uT), max(high, 1.15 * limit_uT))
         _panel_title(ax, f"{f.label}: rms {np.sqrt(np.mean(err**2)):.3f} µT, "
                      f"max |e| {np.max(np.abs(err)):.3f} µT")
         ax.set_ylabel("µT", fontsize=SMALL_PT)
