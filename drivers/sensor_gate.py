@@ -211,7 +211,9 @@ class FrameGate:
         dt = f.t_us - t
         if period is not None and abs(dt - d * period) <= tol:
             return True, period
-        if f.status & sf.STREAM_START and dt > 0:
+        if (f.status & sf.STREAM_START or self._start_armed) and dt > 0:
+            # a new stream (after STARTED, which gave its seq) whose first frames, the one
+            # with STREAM_START among them, were lost: its time is only known to go forward
             return True, self._new_period or period
         if period is None:
             one = self._a_period(dt / d)

@@ -612,9 +612,7 @@ def test_link_stats_keep_every_old_key_and_add_the_rejections():
 
 # --- what the gate must let through: the protocol's own time steps --------------------------
 
-@pytest.mark.parametrize("seed", [15, pytest.param(14, marks=pytest.mark.xfail(
-    strict=True, reason="the gate takes the frame after a new stream's lost first frame (the "
-    "one with STREAM_START) for a stream jump, although STARTED gave its seq and rate"))])
+@pytest.mark.parametrize("seed", [15, 14])
 def test_rate_changes_stops_starts_and_lost_frames_pass_the_gate_untouched(make_sub, seed):
     """Every documented exception to "one period later" (a new rate, a new stream, frames
     lost around them, the 32-bit wrap) is accepted: no frame the sub sent is rejected.
