@@ -29,12 +29,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.app.bench_factory import open_bench, sim_operator  # noqa: E402
 from bench.app.runner import execute_on  # noqa: E402
-from bench.app.session import open_bench, sim_operator  # noqa: E402
 from bench.calibration import CalibrationResult, calibrate  # noqa: E402
 from bench.config import BenchConfig, Location, ReferenceConfig, StoreConfig  # noqa: E402
 from bench.geomag import ReferenceField  # noqa: E402
-from bench.samples import SampleSet  # noqa: E402
+from bench.reference.samples import SampleSet  # noqa: E402
 from bench.store import Store  # noqa: E402
 from procedures import get_procedure  # noqa: E402
 from reports import paper  # noqa: E402

@@ -29,7 +29,7 @@ from bench.calibration import CalibrationResult
 from bench.calibration.evaluation import plane_heading_error_deg, without_constant_deg
 from bench.calibration.params import apply
 from bench.geomag import ReferenceField
-from bench.samples import SampleSet
+from bench.reference.samples import SampleSet
 
 Array = NDArray[np.float64]
 SPIN_AXIS = np.array([0.0, 0.0, 1.0])  # the sub's axis, vertical on the table and the rig
