@@ -13,7 +13,8 @@ import numpy as np
 from pydantic import Field
 
 from bench.calibration.params import apply
-from bench.reference.stations import station_errors, station_name
+from bench.outcomes import Verdict, overall
+from bench.reference.stations import CHECKS, station_errors, station_name
 from bench.run import procedure
 from bench.run.plan import Plan
 from bench.run.procedure import APPLIED_KEY, Procedure, RunContext, RunLookup, number_list
@@ -98,19 +99,15 @@ class Verification(Procedure):
             B = apply(K, b, data.m.mean(axis=0)[None])[0]
             errors = station_errors(g, B, tilt, azimuth, ref.total_uT, ref.dip_deg,
                                     ref.declination_deg, bearing)
-            checks = [
-                ("total field error", errors.total_field_nT, "nT", tol.total_field_nT),
-                ("dip error", errors.dip_deg, "deg", tol.dip_deg),
-                ("inclination error", errors.inclination_deg, "deg", tol.inclination_deg),
-                ("azimuth error", errors.azimuth_deg, "deg", tol.azimuth_deg),
-            ]
+            checks = [(c.name, getattr(errors, c.attribute), c.unit, getattr(tol, c.attribute))
+                      for c in CHECKS]
             for label, value, unit, limit in checks:
                 verdicts.append(ctx.measure(label, value, unit, -limit, limit, station=name))
             ctx.log(f"station {name}: " + ", ".join(
                 f"{label} {float(value):+.3f} {unit}" for label, value, unit, _ in checks))
         set_tilt(ctx, 0.0)
-        failed = verdicts.count("fail")
-        verdict = "fail" if failed else "pass"
+        failed = verdicts.count(Verdict.FAIL)
+        verdict = overall(verdicts)
         ctx.results = {"verdict": verdict, "stations": len(stations),
                        "checks": len(verdicts), "failed": failed, "calibration_run": source}
         ctx.log(f"verification {verdict.upper()}: {len(verdicts) - failed} of "

@@ -34,6 +34,7 @@ from bench.certification.model import (
     Conditions,
     Results,
 )
+from bench.outcomes import MEASUREMENT_VERDICTS, Verdict
 
 DCC_NS = "https://ptb.de/dcc"
 SI_NS = "https://ptb.de/si"
@@ -529,9 +530,9 @@ def _by_station(checks: Iterable[Check]) -> dict[str, list[Check]]:
 
 def _conformity(verdict: str) -> str | None:
     """DCC 3.1.2's conformity for a verdict; None (no statement) for undecided."""
-    if verdict in ("pass", "fail"):
+    if verdict in MEASUREMENT_VERDICTS:
         return verdict
-    if verdict == "undecided":
+    if verdict == Verdict.UNDECIDED:
         return None
     raise ValueError(f"unknown verdict {verdict!r} (pass, fail or undecided)")
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from bench import __version__
 from bench.calibration.params import PARAM_NAMES
+from bench.outcomes import MEASUREMENT_VERDICTS, Verdict
 from bench.reference import survey
 from bench.reference.samples import SampleSet
 from bench.store import Event, Measurement, Run, Store, StoredResult
@@ -236,7 +237,7 @@ def _field_limit_uT(run: Run) -> float | None:
 
 # --- sections --------------------------------------------------------------------------
 def _header(store: Store, run: Run) -> str:
-    verdict = run.verdict if run.verdict in ("pass", "fail") else None
+    verdict = run.verdict if run.verdict in MEASUREMENT_VERDICTS else None
     badge = f' <span class="badge {verdict}">{verdict.upper()}</span>' if verdict else ""
     made = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     ro = " (store read-only)" if store.read_only else ""
@@ -385,7 +386,7 @@ def _measurements(checks: Sequence[Measurement]) -> str:
     has each check once; otherwise one row per check."""
     if not checks:
         return ""
-    failed = sum(c.verdict != "pass" for c in checks)
+    failed = sum(c.verdict != Verdict.PASS for c in checks)
     summary = (f"<p>{len(checks) - failed} of {len(checks)} checks within their limits"
                + (f"; <b class=\"fail\">{failed} failed</b>" if failed else "") + ".</p>")
     names = list(dict.fromkeys(c.name for c in checks))

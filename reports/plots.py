@@ -31,6 +31,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 from numpy.typing import ArrayLike, NDArray
 
+from bench.outcomes import Verdict
 from bench.reference.coverage import SECTIONS, field_directions, section_centres, visited_sections
 
 Array = NDArray[np.float64]
@@ -331,7 +332,7 @@ def verification(checks: Sequence[Check]) -> bytes | None:
         mine = [c for c in checks if c.name == name]
         y = np.array([row[c.station or "-"] for c in mine], float)
         x = np.array([c.value for c in mine], float)
-        ok = np.array([c.verdict == "pass" for c in mine])
+        ok = np.array([c.verdict == Verdict.PASS for c in mine])
         ax.plot(x[ok], y[ok], "o", ms=4, color=PASS_COLOUR, label="pass")
         ax.plot(x[~ok], y[~ok], "x", ms=6, mew=1.5, color=FAIL_COLOUR, label="fail")
         limits = [v for c in mine for v in (c.low, c.high) if v is not None]
@@ -349,7 +350,7 @@ def verification(checks: Sequence[Check]) -> bytes | None:
     axes[0].set_yticks(range(len(stations)))
     axes[0].set_yticklabels(stations)
     axes[0].invert_yaxis()
-    failed = sum(c.verdict != "pass" for c in checks)
+    failed = sum(c.verdict != Verdict.PASS for c in checks)
     fig.suptitle(f"Verification: {len(checks) - failed} of {len(checks)} checks within their "
                  "limits (dashed)", fontsize=TEXT_PT)
     return _png(fig)

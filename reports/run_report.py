@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from bench.certification.decision import overall
 from bench.integrity.chain import ChainStatus
+from bench.outcomes import overall
 from bench.store import Run, Store, StoredCertificate, StoredResult
 
 JSON_SCHEMA_VERSION = 1

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from bench.certification.decision import FAIL, GUARD_BAND, PASS, UNDECIDED, Rule, overall
+from bench.certification.decision import FAIL, GUARD_BAND, PASS, UNDECIDED, Rule
+from bench.outcomes import overall
 
 
 @pytest.mark.parametrize("error, U, verdict", [

@@ -23,6 +23,7 @@ from bench.calibration.evaluation import parameter_errors
 from bench.config import BenchConfig, ReferenceConfig, StoreConfig
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, model_field
 from bench.integrity.keys import KeyStore
+from bench.outcomes import RunStatus
 from bench.store import Store
 from procedures import get_procedure
 from reports.comparison import compare, format_table, noise_floor, uncalibrated_row
@@ -136,7 +137,7 @@ def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool =
 
 def _headline(name: str, summary) -> str:
     r = summary.results
-    if summary.status != "finished":
+    if summary.status != RunStatus.FINISHED:
         return summary.outcome
     if name == "verification":
         return f"{summary.verdict.upper()}: {r['checks'] - r['failed']}/{r['checks']} checks"
@@ -186,7 +187,7 @@ def _documents(store: Store, config: BenchConfig, keys: KeyStore, data_dir: Path
                           overwrite=True)
         written.append(report)
     as_left = rows[-1][1]
-    if as_left.status == "finished":
+    if as_left.status == RunStatus.FINISHED:
         folder = data_dir / "certificates"
         folder.mkdir(exist_ok=True)
         cert, paths = issue(store, config, as_left.run.uid, customer="Demo Drilling Ltd",
@@ -204,7 +205,7 @@ def _documents(store: Store, config: BenchConfig, keys: KeyStore, data_dir: Path
 def _sweep_results(store: Store, rows) -> dict:
     """The azimuth sweep's stored results by method (their warnings and observability)."""
     sweep = dict(rows).get("azimuth-sweep")
-    if sweep is None or sweep.status != "finished":
+    if sweep is None or sweep.status != RunStatus.FINISHED:
         return {}
     return {r.method: r for r in store.results(sweep.run)}
 
@@ -218,7 +219,7 @@ def _identified(row: dict, stored) -> str:
 
 def _lab_result(store: Store, rows):
     for name, summary in rows:
-        if name == "multi-position" and summary.status == "finished":
+        if name == "multi-position" and summary.status == RunStatus.FINISHED:
             return next((r for r in store.results(summary.run) if r.method == "auto"), None)
     return None
 

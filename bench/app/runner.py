@@ -33,6 +33,7 @@ from bench.app.key_commands import bench_sealer, keys_folder
 from bench.config import load_config
 from bench.errors import DeviceUnavailable, Terminated, UserInputError
 from bench.integrity.chain import Sealer
+from bench.outcomes import RunStatus, Verdict
 from bench.ports import DeviceError, Turntable
 from bench.run import records as rec
 from bench.run.engine import RunSummary, StopRequest, run_procedure
@@ -92,9 +93,9 @@ def run_from_cli(args: argparse.Namespace) -> int:
                           lockstep=args.lockstep, sealer=sealer)
         print(format_summary(summary, store.path, args.config))
         print(seal_line(store, summary.run, sealer, keys_folder(args, config)))
-    if summary.status == "aborted":
+    if summary.status == RunStatus.ABORTED:
         return EXIT_ABORTED
-    if summary.status != "finished" or summary.verdict == "fail":
+    if summary.status != RunStatus.FINISHED or summary.verdict == Verdict.FAIL:
         return EXIT_FAILED
     return 0
 
@@ -257,7 +258,7 @@ def seal_line(store: Store, run: Any, sealer: Sealer | None, keys: Path) -> str:
 
 def format_summary(summary: RunSummary, store_path: Path, config_path: Path | None = None
                    ) -> str:
-    verdict = f" {summary.verdict.upper()}" if summary.verdict != "none" else ""
+    verdict = f" {summary.verdict.upper()}" if summary.verdict != Verdict.NONE else ""
     lines = [f"run {summary.run.uid}: {summary.status}{verdict} — {summary.outcome}"]
     results = {k: v for k, v in summary.results.items() if isinstance(v, dict)}
     if results:
@@ -271,7 +272,7 @@ def format_summary(summary: RunSummary, store_path: Path, config_path: Path | No
             lines.append(f"  {method:8} {row['model']:7} {row['field_error_rms_uT']:11.3f} "
                          f"{'' if heading is None else f'{heading:13.3f}':>13} "
                          f"{'yes' if row['identifiable'] else 'no'}")
-    if summary.verdict != "none" and "checks" in summary.results:
+    if summary.verdict != Verdict.NONE and "checks" in summary.results:
         r = summary.results
         lines.append(f"  verification {summary.verdict.upper()}: {r['checks'] - r['failed']} "
                      f"of {r['checks']} checks within limits at {r['stations']} stations")

@@ -20,7 +20,7 @@ import numpy as np
 from bench import __version__
 from bench.calibration.params import pack
 from bench.certification import model as cm
-from bench.certification.decision import UNDECIDED, Rule
+from bench.certification.decision import FAIL, PASS, UNDECIDED, Rule
 from bench.certification.uncertainty import (
     Budget,
     CalibrationData,
@@ -34,16 +34,16 @@ from bench.errors import UserInputError
 from bench.geomag import ReferenceField
 from bench.integrity.chain import Trust
 from bench.integrity.verification import verify_run
+from bench.outcomes import RunStatus
 from bench.reference.samples import SampleSet
-from bench.reference.stations import station_name
+from bench.reference.stations import CHECKS, station_name
 from bench.run.engine import REFERENCE_USED
 from bench.run.procedure import APPLIED_KEY, FITTED_SEGMENTS
 from bench.store import Store
 from bench.store.schema import Measurement, Run, StoredResult
 
 VERIFICATION, CALIBRATION = "verification", "multi-position"
-CHECK_QUANTITIES = {"total field error": "total field", "dip error": "dip",
-                    "inclination error": "inclination", "azimuth error": "azimuth"}
+CHECK_QUANTITIES = {c.name: c.quantity for c in CHECKS}
 
 
 def applied_calibration(store: Store, run: Run) -> str | None:
@@ -68,7 +68,7 @@ def check_subject(store: Store, verification: Run) -> tuple[Run, StoredResult]:
     if verification.procedure != VERIFICATION:
         raise UserInputError(f"run {verification.uid} is a {verification.procedure} run; "
                              "a certificate is issued on the as-left verification run")
-    if verification.status != "finished":
+    if verification.status != RunStatus.FINISHED:
         raise UserInputError(f"verification {verification.uid} is {verification.status}; "
                              "only a finished verification can be certified")
     uid = applied_calibration(store, verification)
@@ -78,7 +78,7 @@ def check_subject(store: Store, verification: Run) -> tuple[Run, StoredResult]:
                              "--as-found")
     calibration = store.get_run(uid)
     auto = next((r for r in store.results(calibration) if r.method == "auto"), None)
-    if calibration.status != "finished" or auto is None:
+    if calibration.status != RunStatus.FINISHED or auto is None:
         raise UserInputError(f"calibration {uid} is not a finished run with an auto result")
     refuse_uncertifiable(uid, auto)
     return calibration, auto
@@ -110,7 +110,7 @@ def find_as_found(store: Store, verification: Run, calibration_uid: str,
     serial = sensor_identity(verification)["serial"]
     if given:
         run = store.get_run(given)
-        if run.procedure != VERIFICATION or run.status != "finished":
+        if run.procedure != VERIFICATION or run.status != RunStatus.FINISHED:
             raise UserInputError(f"--as-found {run.uid} is a {run.status} {run.procedure} "
                                  "run; give a finished verification")
         if sensor_identity(run)["serial"] != serial:
@@ -121,7 +121,7 @@ def find_as_found(store: Store, verification: Run, calibration_uid: str,
                                  f"{calibration_uid}: that is as left, not as found")
         return run
     for run in store.list_runs(1000):  # newest first
-        if run.procedure != VERIFICATION or run.status != "finished" or run.id >= \
+        if run.procedure != VERIFICATION or run.status != RunStatus.FINISHED or run.id >= \
                 verification.id or (run.devices or {}).get("sensor", {}).get("serial") \
                 != serial:
             continue
@@ -151,11 +151,11 @@ def conformity_statement(as_left: cm.Results, rule: Rule) -> tuple[str, str | No
     """The statement, and a recommendation when U leaves conformity undecided."""
     verdict = as_left.verdict
     n = len(as_left.checks)
-    if verdict == "pass":
+    if verdict == PASS:
         return (f"The item conforms: all {n} as-left checks lie within their limits under "
                 f"the decision rule ({rule.rule}).", None)
-    if verdict == "fail":
-        failed = sum(c.verdict == "fail" for c in as_left.checks)
+    if verdict == FAIL:
+        failed = sum(c.verdict == FAIL for c in as_left.checks)
         return (f"The item does NOT conform: {failed} of {n} as-left checks exceed their "
                 f"limits under the decision rule ({rule.rule}).", None)
     undecided = sorted({c.quantity for c in as_left.checks if c.verdict == UNDECIDED})

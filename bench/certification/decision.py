@@ -15,8 +15,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bench.outcomes import Verdict
+
 SIMPLE, GUARD_BAND = "simple", "guard-band"
-PASS, FAIL, UNDECIDED = "pass", "fail", "undecided"
+PASS, FAIL, UNDECIDED = Verdict.PASS, Verdict.FAIL, Verdict.UNDECIDED
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,7 @@ class Rule:
     guard_band: float = 1.0  # w as a multiple of U
     max_u_fraction: float = 0.5  # simple acceptance needs U ≤ this · L
 
-    def verdict(self, error: float, limit: float, U: float | None) -> str:
+    def verdict(self, error: float, limit: float, U: float | None) -> Verdict:
         e = abs(error)
         if U is None:  # no uncertainty evaluated (as found): the value against the limit
             return PASS if e <= limit else FAIL
@@ -48,9 +50,3 @@ class Rule:
                 "conforms if |error| ≤ limit − w, does not conform if |error| > limit + w, "
                 "and is undecided in between.")
 
-
-def overall(verdicts: list[str]) -> str:
-    """fail if any check fails, undecided if any is undecided, else pass."""
-    if FAIL in verdicts:
-        return FAIL
-    return UNDECIDED if UNDECIDED in verdicts else PASS

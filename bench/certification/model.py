@@ -14,15 +14,16 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from bench.certification.decision import overall
+from bench.outcomes import overall
+from bench.reference.stations import CHECKS
 
 CERTIFICATE_SCHEMA_VERSION = 1
 INTEGRITY_SCHEMA_VERSION = 1
 COVERAGE_FACTOR = 2.0  # k = 2: about 95 % for a normal distribution
 COVERAGE_PROBABILITY = 0.95
 
-QUANTITIES = ("total field", "dip", "inclination", "azimuth")
-UNITS = {"total field": "nT", "dip": "deg", "inclination": "deg", "azimuth": "deg"}
+QUANTITIES = tuple(c.quantity for c in CHECKS)  # "total field", "dip", ...
+UNITS = {c.quantity: c.unit for c in CHECKS}
 
 
 @dataclass(frozen=True)

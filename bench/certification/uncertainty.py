@@ -70,8 +70,9 @@ from bench.reference.stations import CHECKS, station_errors
 
 Array = NDArray[np.float64]
 
-QUANTITIES = ("total_field", "dip", "inclination", "azimuth")  # the order of every (…, 4) axis
-UNITS = ("nT", "deg", "deg", "deg")
+# the order of every (…, 4) axis: "total_field", "dip", "inclination", "azimuth"
+QUANTITIES = tuple(c.quantity.replace(" ", "_") for c in CHECKS)
+UNITS = tuple(c.unit for c in CHECKS)
 COMPONENTS = ("fit", "noise", "residual", "encoder", "reference")  # the order of (…, 5)
 COVERAGE_FACTOR = 2.0  # k = 2: about 95 % for a near-normal output
 COVERAGE_PROBABILITY = 0.95  # the Monte Carlo's coverage interval
@@ -410,7 +411,7 @@ class Budget:
         without " error" ("total field", "dip", "inclination", "azimuth"); rounded to two
         significant digits unless ``rounded`` is False."""
         U = self.U_rounded if rounded else self.U
-        return {(station, CHECKS[q][0].removesuffix(" error")): float(U[s, q])
+        return {(station, CHECKS[q].quantity): float(U[s, q])
                 for s, station in enumerate(self.stations) for q in range(len(QUANTITIES))}
 
     def to_dict(self) -> dict:
@@ -421,7 +422,7 @@ class Budget:
             quantities = {}
             for q, quantity in enumerate(QUANTITIES):
                 quantities[quantity] = {
-                    "measurement": CHECKS[q][0], "unit": UNITS[q],
+                    "measurement": CHECKS[q].name, "unit": UNITS[q],
                     "value": float(self.values[s, q]),
                     "value_rounded": round_to_uncertainty(self.values[s, q], self.U[s, q]),
                     "components": {c: float(self.components[s, q, j])

@@ -21,6 +21,7 @@ thousands of Monte Carlo draws (``bench.certification.uncertainty``): one formul
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,15 +30,33 @@ from bench.reference import survey
 
 Array = NDArray[np.float64]
 
-# (measurement name, unit) of each check, in the order of ``StationErrors.stacked``.
 def station_name(tilt_deg: float, outer_deg: float) -> str:
     """A verification station's name, as the procedure records it and a certificate finds
     it (its samples are the segment ``station NAME``)."""
     return f"inc {tilt_deg:g} az {outer_deg:g}"
 
 
-CHECKS = (("total field error", "nT"), ("dip error", "deg"), ("inclination error", "deg"),
-          ("azimuth error", "deg"))
+class Check(NamedTuple):
+    """One check of a verification station, the one place its name is spelled: the
+    procedure measures it under ``name``, the certificate states its ``quantity``, and
+    ``attribute`` names both its ``StationErrors`` field and its tolerance in the bench
+    configuration (``[tolerances]``)."""
+
+    name: str  # the measurement's name: "dip error"
+    unit: str
+
+    @property
+    def quantity(self) -> str:
+        return self.name.removesuffix(" error")
+
+    @property
+    def attribute(self) -> str:
+        return f"{self.quantity.replace(' ', '_')}_{self.unit}"
+
+
+# The checks of a station, in the order of ``StationErrors.stacked``.
+CHECKS = (Check("total field error", "nT"), Check("dip error", "deg"),
+          Check("inclination error", "deg"), Check("azimuth error", "deg"))
 
 
 @dataclass(frozen=True)
@@ -51,8 +70,7 @@ class StationErrors:
 
     def stacked(self) -> Array:
         """The four errors along a new last axis, in the order of ``CHECKS``."""
-        return np.stack([self.total_field_nT, self.dip_deg, self.inclination_deg,
-                         self.azimuth_deg], axis=-1)
+        return np.stack([getattr(self, c.attribute) for c in CHECKS], axis=-1)
 
 
 def expected_attitude(tilt_deg: ArrayLike, outer_deg: ArrayLike, bearing_deg: ArrayLike,
@@ -89,4 +107,4 @@ def station_errors(g: ArrayLike, B: ArrayLike, tilt_deg: ArrayLike, outer_deg: A
     )
 
 
-__all__ = ["CHECKS", "StationErrors", "expected_attitude", "station_errors"]
+__all__ = ["CHECKS", "Check", "StationErrors", "expected_attitude", "station_errors"]

@@ -36,6 +36,7 @@ from bench.config import BenchConfig
 from bench.errors import StoreWriteError, Terminated, UserInputError
 from bench.geomag import ReferenceField
 from bench.integrity.chain import Sealer
+from bench.outcomes import RunStatus, Verdict, run_verdict, within
 from bench.ports import (
     FAULT,
     LINK,
@@ -104,44 +105,37 @@ class Devices:
 @dataclass
 class RunSummary:
     run: RunRef
-    status: str  # finished, failed, aborted
+    status: RunStatus  # finished, failed, aborted
     outcome: str
-    verdict: str  # pass, fail, none
+    verdict: Verdict  # pass, fail, none
     results: dict[str, Any] = field(default_factory=dict)
 
 
-def classify(exc: BaseException, stop_requested: bool = False) -> tuple[str, str]:
+def classify(exc: BaseException, stop_requested: bool = False) -> tuple[RunStatus, str]:
     """(status, outcome) for an exception that ended a run."""
     name = type(exc).__name__
     if isinstance(exc, Terminated):
-        return "aborted", "terminated (SIGTERM)"
+        return RunStatus.ABORTED, "terminated (SIGTERM)"
     if isinstance(exc, KeyboardInterrupt):
-        return "aborted", "interrupted by Ctrl-C"
+        return RunStatus.ABORTED, "interrupted by Ctrl-C"
     if isinstance(exc, OperatorAbort):
-        return "aborted", f"operator abort: {exc}"
+        return RunStatus.ABORTED, f"operator abort: {exc}"
     if stop_requested:  # the table stop behind an abort ends a wait with some error
-        return "aborted", f"operator abort: stopped by the operator ({name}: {exc})"
+        return RunStatus.ABORTED, f"operator abort: stopped by the operator ({name}: {exc})"
     if isinstance(exc, DeviceError) and exc.kind == SAFETY:
-        return "aborted", f"safety stop: {exc}"
+        return RunStatus.ABORTED, f"safety stop: {exc}"
     if isinstance(exc, DeviceError):
         label, text = _KIND_LABELS.get(exc.kind, "device error"), str(exc)
-        return "failed", text if text.startswith(label) else f"{label}: {text}"
+        return RunStatus.FAILED, text if text.startswith(label) else f"{label}: {text}"
     if isinstance(exc, StepFailed):
-        return "failed", f"step failed: {exc}"
+        return RunStatus.FAILED, f"step failed: {exc}"
     if isinstance(exc, UserInputError):
-        return "failed", str(exc)
-    return "failed", f"internal error ({name}): {exc}"  # a bug: the name helps the report
+        return RunStatus.FAILED, str(exc)
+    return RunStatus.FAILED, f"internal error ({name}): {exc}"  # a bug: the name helps the report
 
 
 _KIND_LABELS = {LINK: "lost link", FAULT: "device fault", TIMEOUT: "timed out",
                 REJECTED: "command rejected"}
-
-
-def run_verdict(verdicts: Sequence[str], status: str) -> str:
-    """fail if any measurement failed; pass if the run finished and every one passed."""
-    if "fail" in verdicts:
-        return "fail"
-    return "pass" if verdicts and status == "finished" else "none"
 
 
 class StoreLookup:
@@ -156,7 +150,7 @@ class StoreLookup:
         store = self.store
         if run:
             found = store.get_run(run)
-            if found.procedure != CALIBRATION_PROCEDURE or found.status != "finished":
+            if found.procedure != CALIBRATION_PROCEDURE or found.status != RunStatus.FINISHED:
                 raise UserInputError(f"run {found.uid} is a {found.status} {found.procedure} "
                                      f"run; give a finished {CALIBRATION_PROCEDURE} run")
             serial = _sensor_serial(found.devices)
@@ -164,7 +158,8 @@ class StoreLookup:
                 raise UserInputError(f"run {found.uid} calibrated sub {serial}, but sub "
                                      f"{sensor} is on the bench; give a run of this sub")
         else:
-            found = store.latest_run(CALIBRATION_PROCEDURE, "finished", sensor_serial=sensor)
+            found = store.latest_run(CALIBRATION_PROCEDURE, RunStatus.FINISHED,
+                                     sensor_serial=sensor)
             if found is None:
                 raise UserInputError(f"no finished {CALIBRATION_PROCEDURE} run of sub "
                                      f"{sensor} to verify; run {CALIBRATION_PROCEDURE} first "
@@ -222,12 +217,10 @@ class EngineContext:
         return device_seconds * margin + 10.0
 
     def measure(self, name: str, value: float, unit: str, low: float | None = None,
-                high: float | None = None, station: str | None = None) -> str:
+                high: float | None = None, station: str | None = None) -> Verdict:
         """Record a measured value with its limits; returns the verdict (pass/fail)."""
         value = float(value)
-        ok = np.isfinite(value) and (low is None or value >= low) and \
-            (high is None or value <= high)
-        verdict = "pass" if ok else "fail"
+        verdict = within(value, low, high)
         self.verdicts.append(verdict)
         self._emit(rec.MeasurementTaken, name=name, value=value, unit=unit, low=low,
                    high=high, verdict=verdict, station=station)
@@ -399,7 +392,7 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     ctx = EngineContext(run, bus, store_sub, devices, acquisition, operator, config, reference,
                      params, identities["sensor"]["serial"],
                      stop if stop is not None else StopRequest())
-    status, outcome = "finished", "completed"
+    status, outcome = RunStatus.FINISHED, "completed"
     interrupted: BaseException | None = None
     with clock.actor():
         try:
@@ -417,10 +410,10 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
             # that the table stop ends, the step that sees it): the signal is the cause
             signalled = getattr(ctx.stop, "interrupt", None)
             if store_sub.failure is not None:  # the store stopped taking the records
-                status, outcome = "failed", store_sub.outcome
+                status, outcome = RunStatus.FAILED, store_sub.outcome
             else:
                 status, outcome = classify(signalled or exc, ctx.stop.is_set())
-            if status == "failed":
+            if status == RunStatus.FAILED:
                 with contextlib.suppress(StoreWriteError):  # error() below reports it
                     ctx._emit(rec.LogLine, level="error", message=outcome,
                               data={"traceback": traceback.format_exc()})

@@ -20,6 +20,7 @@ from typing import Any
 
 from bench.errors import StoreWriteError, UserInputError
 from bench.integrity.chain import Sealer
+from bench.outcomes import RunStatus, Verdict
 from bench.run import records as rec
 from bench.store import FREE_SPACE_MARGIN_BYTES, RunRef, SampleWriter, Store, StoreError
 
@@ -158,9 +159,9 @@ class StoreSubscriber:
             if self._writer is not None:  # its rows cannot go in: stop retrying them
                 with contextlib.suppress(*WRITE_ERRORS):
                     self._writer.close()
-            if status == "finished":
-                status, outcome = "failed", self.outcome
-                verdict = "fail" if verdict == "fail" else "none"
+            if status == RunStatus.FINISHED:
+                status, outcome = RunStatus.FAILED, self.outcome
+                verdict = Verdict.FAIL if verdict == Verdict.FAIL else Verdict.NONE
             elif not outcome.startswith("store "):
                 outcome += f" ({self.outcome})"
         if not record.stop_confirmed:

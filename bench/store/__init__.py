@@ -33,7 +33,7 @@ from bench.store.files import (
     default_store_path,
 )
 from bench.store.run_data import EVENT_KINDS, LOG_LEVELS, RunData
-from bench.store.runs import END_STATUSES, INTERRUPTED_OUTCOME, VERDICTS, Runs
+from bench.store.runs import INTERRUPTED_OUTCOME, Runs
 from bench.store.samples import Samples, SampleWriter, WriterStats
 from bench.store.schema import (
     AuditEntry,
@@ -57,8 +57,8 @@ class Store(Runs, Samples, RunData, ChainLinks, Certificates, Trends, StoreFile)
     lock, transactions and the audit trail)."""
 
 
-__all__ = ["END_STATUSES", "EVENT_KINDS", "FREE_SPACE_MARGIN_BYTES", "INTERRUPTED_OUTCOME",
-           "LOG_LEVELS", "VERDICTS", "AuditEntry", "CertificateAction", "CertificateNumberTaken",
+__all__ = ["EVENT_KINDS", "FREE_SPACE_MARGIN_BYTES", "INTERRUPTED_OUTCOME",
+           "LOG_LEVELS", "AuditEntry", "CertificateAction", "CertificateNumberTaken",
            "Event", "Measurement", "Run", "RunKey", "RunRef", "SampleWriter", "Store",
            "StoreError", "StoredCertificate", "StoredResult", "TrendRow", "WriterStats",
            "default_store_path"]

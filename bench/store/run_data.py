@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from bench.outcomes import MEASUREMENT_VERDICTS
 from bench.store.schema import (
     Event,
     Measurement,
@@ -99,7 +100,7 @@ class RunData(StoreFile):
                         low: float | None, high: float | None, verdict: str,
                         station: str | None = None) -> int:
         """Store a verification check as taken: value, unit, limits and the verdict given."""
-        if verdict not in ("pass", "fail"):
+        if verdict not in MEASUREMENT_VERDICTS:
             raise ValueError(f"verdict must be 'pass' or 'fail', not {verdict!r}")
         if not math.isfinite(value):
             raise ValueError(f"measurement {name!r}: value {value} is not a finite number")

@@ -16,8 +16,8 @@ from bench.integrity.chain import (
     Sealer,
     seal_message,
 )
+from bench.outcomes import END_STATUSES, RUN_STATUSES, RUN_VERDICTS, RunStatus, Verdict
 from bench.store.schema import (
-    RUN_STATUSES,
     Run,
     RunRef,
 )
@@ -27,9 +27,11 @@ if TYPE_CHECKING:
 
 from bench.store.files import RunKey, StoreError, StoreFile, _json, _now, _space_hint
 
-END_STATUSES = ("finished", "failed", "aborted")
-VERDICTS = ("pass", "fail", "none")
 INTERRUPTED_OUTCOME = "the process ended without closing the run (killed or crashed)"
+
+
+def _values(members: tuple[RunStatus, ...] | tuple[Verdict, ...]) -> tuple[str, ...]:
+    return tuple(str(m) for m in members)  # an error message lists the strings, not reprs
 
 
 class Runs(StoreFile):
@@ -61,14 +63,14 @@ class Runs(StoreFile):
         return RunRef(run_id, uid)
 
     def finish_run(self, run: RunKey, status: str, outcome: str,
-                   verdict: str = "none", sealer: Sealer | None = None) -> None:
+                   verdict: str = Verdict.NONE, sealer: Sealer | None = None) -> None:
         """Record how a run ended and its verdict (pass, fail, none); a run ends once (a
         second call raises UserInputError).  With ``sealer`` (the bench key) the chain's
         head is signed in the same transaction: the run is sealed."""
         if status not in END_STATUSES:
-            raise ValueError(f"status must be one of {END_STATUSES}, not {status!r}")
-        if verdict not in VERDICTS:
-            raise ValueError(f"verdict must be one of {VERDICTS}, not {verdict!r}")
+            raise ValueError(f"status must be one of {_values(END_STATUSES)}, not {status!r}")
+        if verdict not in RUN_VERDICTS:
+            raise ValueError(f"verdict must be one of {_values(RUN_VERDICTS)}, not {verdict!r}")
         ref = self._ref(run)
         lost: StoreError | None = None
         for writer in [w for w in self._writers if w.run.id == ref.id]:
@@ -167,7 +169,7 @@ class Runs(StoreFile):
         """The newest run of ``procedure`` with ``status`` on the sub ``sensor_serial``
         (each may be None: any)."""
         if status is not None and status not in RUN_STATUSES:
-            raise ValueError(f"status must be one of {RUN_STATUSES}, not {status!r}")
+            raise ValueError(f"status must be one of {_values(RUN_STATUSES)}, not {status!r}")
         rows = self._query(self._RUN_SQL + " WHERE (?1 IS NULL OR r.procedure = ?1) AND "
                            "(?2 IS NULL OR r.status = ?2) AND (?3 IS NULL OR "
                            "json_extract(r.devices, '$.sensor.serial') = ?3) "

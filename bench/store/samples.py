@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bench.errors import UserInputError
+from bench.outcomes import RunStatus
 from bench.ports import Sample
 from bench.reference.samples import SampleSet, save_csv
 from bench.store.schema import (
@@ -35,7 +36,7 @@ class Samples(StoreFile):
                       ) -> SampleWriter:
         """A buffered writer for a running run's samples (see ``SampleWriter``)."""
         found = self.get_run(run)
-        if found.status != "running":
+        if found.status != RunStatus.RUNNING:
             raise UserInputError(f"run {found.uid} has ended ({found.status}); samples are "
                                  "recorded only while a run is running")
         writer = SampleWriter(self, found.ref, max_delay_s, max_rows)

@@ -24,12 +24,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bench.errors import UserInputError
+from bench.outcomes import MEASUREMENT_VERDICTS, RUN_STATUSES, RUN_VERDICTS, run_state
 
 if TYPE_CHECKING:
     from bench.calibration.api import CalibrationResult
 
 APPLICATION_ID = 0x4D47424E  # "MGBN": marks the file as a magbench store (PRAGMA application_id)
-RUN_STATUSES = ("running", "finished", "failed", "aborted", "interrupted")
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,11 @@ def _append_only(table: str) -> tuple[str, ...]:
         for op in ("UPDATE", "DELETE"))
 
 
-_STATUS_LIST = ", ".join(f"'{s}'" for s in RUN_STATUSES)
+def _sql_list(values: tuple[str, ...]) -> str:
+    return ", ".join(f"'{v}'" for v in values)
+
+
+_STATUS_LIST = _sql_list(RUN_STATUSES)
 
 V1 = Migration(1, "runs, samples, events (and log lines), results, measurements, audit", (
     f"""CREATE TABLE runs (
@@ -109,7 +113,7 @@ V1 = Migration(1, "runs, samples, events (and log lines), results, measurements,
         created_at TEXT NOT NULL
     )""",
     "CREATE INDEX results_run ON results(run_id)",
-    """CREATE TABLE measurements (
+    f"""CREATE TABLE measurements (
         id INTEGER PRIMARY KEY,
         run_id INTEGER NOT NULL REFERENCES runs(id),
         name TEXT NOT NULL,
@@ -117,7 +121,7 @@ V1 = Migration(1, "runs, samples, events (and log lines), results, measurements,
         unit TEXT NOT NULL,
         low REAL,                              -- NULL: no lower limit
         high REAL,                             -- NULL: no upper limit
-        verdict TEXT NOT NULL CHECK (verdict IN ('pass', 'fail')),
+        verdict TEXT NOT NULL CHECK (verdict IN ({_sql_list(MEASUREMENT_VERDICTS)})),
         station TEXT,
         t TEXT NOT NULL
     )""",
@@ -141,7 +145,7 @@ V1 = Migration(1, "runs, samples, events (and log lines), results, measurements,
 
 V2 = Migration(2, "run verdict and station; each sample's pairing time bound; result "
                "details (warnings, outliers, bound hits, thermal model)", (
-    "ALTER TABLE runs ADD COLUMN verdict TEXT CHECK (verdict IN ('pass', 'fail', 'none'))",
+    f"ALTER TABLE runs ADD COLUMN verdict TEXT CHECK (verdict IN ({_sql_list(RUN_VERDICTS)}))",
     "ALTER TABLE runs ADD COLUMN station TEXT",
     "ALTER TABLE samples ADD COLUMN pair_bound_s REAL",  # NULL: not paired
     # warnings, outliers, bound hits and the thermal model of a result (JSON; NULL before)
@@ -304,8 +308,7 @@ class Run:
     @property
     def state(self) -> str:
         """How it ended and, where there is one, its verdict: ``finished FAIL``."""
-        return self.status + (f" {self.verdict.upper()}"
-                              if self.verdict in ("pass", "fail") else "")
+        return run_state(self.status, self.verdict)
 
     @property
     def ref(self) -> RunRef:

@@ -52,6 +52,7 @@ from bench.app.runner import execute_on
 from bench.config import BenchConfig
 from bench.errors import UserInputError
 from bench.integrity.chain import Sealer
+from bench.outcomes import RunStatus, Verdict
 from bench.run import records as rec
 from bench.run.engine import RunSummary
 from bench.store import Store
@@ -305,8 +306,8 @@ class MagbenchConsole(App):
                                         self.plot_feed, self._event_line,
                                         *self.subscribers], sealer=self.sealer)
             self.last_summary = summary
-            verdict = f" {summary.verdict.upper()}" if summary.verdict != "none" else ""
-            style = "" if summary.status == "finished" else "bold white on red"
+            verdict = f" {summary.verdict.upper()}" if summary.verdict != Verdict.NONE else ""
+            style = "" if summary.status == RunStatus.FINISHED else "bold white on red"
             self._from_worker(self.say, f"run {summary.run.uid}: {summary.status}{verdict} "
                               f"— {summary.outcome}", style)
             self.selected_run = summary.run.uid

@@ -16,6 +16,7 @@ from rich.text import Text
 from textual.containers import VerticalScroll
 from textual.widgets import DataTable, Static
 
+from bench.outcomes import Verdict
 from bench.store import Store
 
 # (label, width): 72 columns with their gaps, so 80 columns hold the table and its
@@ -102,7 +103,7 @@ def render_results(run: Any, results: Sequence[Any], measurements: Sequence[Any]
                  style="bold underline")
     for m in measurements:
         low, high = _num(m.low, ".4g"), _num(m.high, ".4g")
-        style = "" if m.verdict == "pass" else "bold red"
+        style = "" if m.verdict == Verdict.PASS else "bold red"
         name = m.name if m.station is None else f"{m.station} {m.name}"
         t.append(f"{name[:30]:30} {_num(m.value, '.4g'):>8} {m.unit:5} "
                  f"[{low}, {high}]".ljust(64) + f"{m.verdict.upper()}\n", style=style)

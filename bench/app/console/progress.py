@@ -36,6 +36,7 @@ from textual.app import ComposeResult
 from textual.containers import Horizontal
 from textual.widgets import ProgressBar, Static
 
+from bench.outcomes import RunStatus
 from bench.run import records as rec
 from bench.run.plan import Plan, PlannedSolve
 
@@ -259,7 +260,7 @@ class ProgressModel:
                 if record.method is not None:
                     s = self._follow_solve(s, record.method, record.method_fraction or 0.0)
             case rec.RunEnded(status=status):
-                self.state = replace(s, running=False, fraction=1.0 if status == "finished"
+                self.state = replace(s, running=False, fraction=1.0 if status == RunStatus.FINISHED
                                      else fraction, last_t=record.t_s, ended=status)
                 return
             case _:

@@ -11,6 +11,8 @@ samples' CSV and the HTML run report in its directory.
 
 from __future__ import annotations
 
+from bench.outcomes import MEASUREMENT_VERDICTS, RunStatus, Verdict, overall
+
 import logging
 import os
 import shutil
@@ -186,7 +188,7 @@ def _run(nsc: NightlyScenario, spec: CaseSpec, work: Path) -> dict[str, Any]:
         link = bench.sensor.link_stats()
         figures = _figures(store, summary, procedure.name, tap, scenario, link)
         figures["table_stopped"] = _figure("table_stopped", float(
-            at_rest and (not ended or ended[-1].stop_confirmed or summary.status != "finished")))
+            at_rest and (not ended or ended[-1].stop_confirmed or summary.status != RunStatus.FINISHED)))
         return {"run_uid": summary.run.uid, "status": summary.status,
                 "verdict": summary.verdict, "outcome": summary.outcome, "figures": figures,
                 "link": link}

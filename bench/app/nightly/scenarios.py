@@ -27,11 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from bench.errors import UserInputError
+from bench.outcomes import END_STATUSES, RUN_VERDICTS
 from procedures import get_procedure
 
 DEFAULT_DIR = Path(__file__).resolve().parents[3] / "sim_drivers" / "scenarios" / "nightly"
-STATUSES = ("finished", "failed", "aborted")
-VERDICTS = ("pass", "fail", "none")
 _NIGHTLY = {"procedure", "summary", "parameters", "expect", "link", "inject", "checks"}
 _CHECK = {"metric", "max", "min", "name"}
 _INJECT = {"after_samples", "frames", "seq_offset", "t_offset_us", "m_uT"}
@@ -127,10 +126,10 @@ def _parse(path: Path, doc: dict[str, Any]) -> NightlyScenario:
     _keys(expect, {"status", "verdict"}, "[nightly] expect")
     status = str(expect.get("status", "finished"))
     verdict = expect.get("verdict")
-    if status not in STATUSES:
-        raise ValueError(f"[nightly] expect.status must be one of {', '.join(STATUSES)}")
-    if verdict is not None and verdict not in VERDICTS:
-        raise ValueError(f"[nightly] expect.verdict must be one of {', '.join(VERDICTS)}")
+    if status not in END_STATUSES:
+        raise ValueError(f"[nightly] expect.status must be one of {', '.join(END_STATUSES)}")
+    if verdict is not None and verdict not in RUN_VERDICTS:
+        raise ValueError(f"[nightly] expect.verdict must be one of {', '.join(RUN_VERDICTS)}")
     link = dict(nightly.get("link", {}))
     _keys(link, _LINK, "[nightly] link")
     p_drop = float(link.get("byte_drop_probability", 0.0))
