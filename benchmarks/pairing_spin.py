@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.acquisition.pairing import AngleRecorder, pair  # noqa: E402
 from bench.geomag import ReferenceField  # noqa: E402
+from bench.reference.angles import wrap180  # noqa: E402
 from drivers.sensor_sub import Sample, SensorSub  # noqa: E402
 from sim_drivers.clock import SimClock, device_ticks  # noqa: E402
 from sim_drivers.motion import AxisId, Command, Mode, MotionModel  # noqa: E402
@@ -61,7 +62,7 @@ def one_spin(seed: int) -> tuple[float, float, float]:
         sim.stop()
     p = pair(samples, rec)
     truth = np.array([motion.angles_at(s.device_time_s)[0] for s in samples])
-    err = np.abs((p.outer_deg - truth + 180.0) % 360.0 - 180.0)
+    err = np.abs(wrap180(p.outer_deg - truth))
     inside = float(np.mean(err <= p.angle_uncertainty_deg))
     return float(np.nanmax(err)), float(np.nanmax(p.angle_uncertainty_deg)), inside
 

@@ -12,6 +12,7 @@ from pydantic import Field
 from bench.calibration import calibrate
 from bench.errors import UserInputError
 from bench.ports import Axis
+from bench.reference.angles import wrap180
 from bench.reference.samples import SampleSet
 from bench.reference.survey import heading_vs_encoder_rms  # in the core: reports compute it too
 from bench.run.operator import OperatorAbort
@@ -102,7 +103,7 @@ class Planner:
         self.inner = inner_deg
 
     def outer_to(self, name: str, angle_deg: float) -> None:
-        delta = (angle_deg - self.outer + 180.0) % 360.0 - 180.0  # the shortest way
+        delta = float(wrap180(angle_deg - self.outer))  # the shortest way
         self.add(name, move_time(delta, *OUTER_POSITIONING))
         self.outer = angle_deg % 360.0
 

@@ -24,6 +24,7 @@ from bench.acquisition.clock_map import ClockMap, fit_clock, lower_hull
 from bench.acquisition.pairing import AngleRecorder, AngleTrack, pair, sub_clock_fit
 from bench.clock import WALL_CLOCK, Clock, LockstepClock
 from bench.geomag import ReferenceField
+from bench.reference.angles import wrap180
 from drivers.sensor_sub import Sample, SensorSub
 from sim_drivers.clock import SimClock, device_ticks
 from sim_drivers.motion import AxisId, Command, Mode, MotionModel
@@ -32,10 +33,6 @@ from sim_drivers.sensor_sub import SensorSubSimulator
 
 REF = ReferenceField(total_uT=52.84, dip_deg=53.83, declination_deg=-5.44, source="test")
 DEADLINE_S = 5.0
-
-
-def wrap180(x: np.ndarray) -> np.ndarray:
-    return (np.asarray(x) + 180.0) % 360.0 - 180.0
 
 
 # --- clock fits ------------------------------------------------------------------------

@@ -16,6 +16,7 @@ import pytest
 from test_driver_turntable_bench import SimBench, ready_driver
 
 from bench.ports import Axis, Direction, Turntable
+from bench.reference.angles import wrap180
 from drivers.modbus_link import Endpoint
 from drivers.modbus_turntable import ModbusTurntable
 from drivers.register_map import DEFAULT_MAP_PATH
@@ -39,7 +40,7 @@ def bench() -> Iterator[SimBench]:
 
 
 def angle_close(a: float, b: float, tol: float = 1e-3) -> bool:
-    return abs((a - b + 180.0) % 360.0 - 180.0) <= tol
+    return abs(wrap180(a - b)) <= tol
 
 
 def writes(tt: ModbusTurntable) -> list[tuple[int, tuple[int, ...]]]:

@@ -32,6 +32,7 @@ from bench.config import BenchConfig, Station
 from bench.errors import UserInputError
 from bench.geomag import ReferenceField
 from bench.ports import Axis, Direction, SensorStream, Turntable
+from bench.reference.angles import wrap180
 from bench.run import procedure
 from bench.run import records as rec
 from bench.run.engine import RunSummary, run_procedure
@@ -164,7 +165,7 @@ def test_a_sweep_runs_to_the_end_with_paired_samples_and_ordered_records(store: 
     bounds = np.array([r.pair_bound_s for r in rev])
     assert np.all((bounds > 0) & (bounds < 0.005))
     truth = np.array([fb.turntable.angles_at(r.host_time_s)[0] % 360.0 for r in rev])
-    error = np.abs((np.array([r.outer_deg for r in rev]) - truth + 180.0) % 360.0 - 180.0)
+    error = np.abs(wrap180(np.array([r.outer_deg for r in rev]) - truth))
     assert np.median(error) < 1e-6  # interpolation is exact at a constant rate
     assert np.all(error <= 60.0 * bounds + 60.0 * 0.02 / 4)  # a kink: rate × poll / 4
     assert summary.results["lm"]["heading_vs_encoder_rms_deg"] < 0.3

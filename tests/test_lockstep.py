@@ -20,6 +20,7 @@ from bench.acquisition.loop import Acquisition
 from bench.acquisition.pairing import AngleRecorder
 from bench.app.bench_factory import open_bench
 from bench.config import BenchConfig, StoreConfig
+from bench.reference.angles import wrap180
 from bench.store import Store
 from drivers.sensor_sub import SensorSub
 
@@ -86,7 +87,7 @@ def test_lockstep_pairing_is_exact_to_the_grid(spin_run: dict[str, Any]) -> None
     rows, truth = spin_run["rows"], spin_run["truth"]
     paired = np.array([r.outer_deg for r in rows])
     bound = np.array([r.pair_bound_s for r in rows]) * np.degrees(20.0)  # rate × time bound
-    error = (paired - truth + 180.0) % 360.0 - 180.0
+    error = wrap180(paired - truth)
     assert len(rows) >= 55
     assert np.all(np.abs(error) <= bound + 1e-6)
 

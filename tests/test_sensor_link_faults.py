@@ -32,6 +32,7 @@ from bench.clock import LockstepClock
 from bench.config import BenchConfig, StoreConfig
 from bench.geomag import ReferenceField
 from bench.ports import Axis, Sample
+from bench.reference.angles import wrap180
 from bench.store import Store
 from drivers import sensor_frames as sf
 from drivers.sensor_gate import LIMITS, FrameGate
@@ -534,7 +535,7 @@ def test_the_acquisition_hands_on_a_reset_while_running_and_pairs_across_it(benc
         paired = [s for s in part if s.outer_deg is not None]
         assert len(paired) >= len(part) - 3  # the last few may not be bracketed by polls
         truth = np.array([sim.motion.angles_at(s.device_time_s + offset)[0] for s in paired])
-        error = (np.array([s.outer_deg for s in paired]) - truth + 180.0) % 360.0 - 180.0
+        error = wrap180(np.array([s.outer_deg for s in paired]) - truth)
         bound = np.array([s.pair_bound_s for s in paired]) * 30.0
         assert np.all(np.abs(error) <= bound + 1e-6)
 
@@ -585,7 +586,7 @@ def test_a_drilling_run_follows_a_reset_and_pairs_the_samples_after_it(faulty_dr
     assert k >= 100 and len(after) >= len(rows) - k - 5 >= 10
     origin = bench.sim.sensor.clock_origin_s
     truth = np.array([bench.sim.motion.angles_at(r.device_time_s + origin)[0] for r in after])
-    error = (np.array([r.outer_deg for r in after]) - truth + 180.0) % 360.0 - 180.0
+    error = wrap180(np.array([r.outer_deg for r in after]) - truth)
     bound = np.array([r.pair_bound_s for r in after]) * np.degrees(2.0)
     assert np.all(np.abs(error) <= bound + 1e-6)  # the new clock, not the old one
     stats = link_counters(store, summary)

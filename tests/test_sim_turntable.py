@@ -24,6 +24,7 @@ from pymodbus.exceptions import ModbusIOException
 from pymodbus.framer import FramerType
 from test_driver_turntable_bench import SimBench
 
+from bench.reference.angles import wrap180
 from sim_drivers.clock import SimClock
 from sim_drivers.motion import AxisId, Command, Degrade, Mode, MotionModel, Reject
 
@@ -158,7 +159,7 @@ def exc_code(r: Any) -> int | None:
 
 def pos_close(a: float, b: float, tol: float = 1e-3) -> bool:
     """Angles equal modulo 360."""
-    return abs((a - b + 180.0) % 360.0 - 180.0) <= tol
+    return abs(wrap180(a - b)) <= tol
 
 
 # --- identity, status, heartbeat ------------------------------------------------------------

@@ -65,6 +65,7 @@ from bench.calibration.residuals import FieldResiduals
 from bench.calibration.screening import screen
 from bench.errors import UserInputError
 from bench.geomag import ReferenceField
+from bench.reference.angles import wrap180
 from bench.reference.samples import SampleSet
 from bench.reference.stations import CHECKS, station_errors
 
@@ -528,7 +529,7 @@ def _errors(g: ArrayLike, B: ArrayLike, tilt: ArrayLike, outer: ArrayLike, total
 def _difference(plus: Array, minus: Array) -> Array:
     """plus − minus over the last axis (QUANTITIES), the azimuth wrapped."""
     d = plus - minus
-    d[..., 3] = np.mod(d[..., 3] + 180.0, 360.0) - 180.0
+    d[..., 3] = wrap180(d[..., 3])
     return d
 
 

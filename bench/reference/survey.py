@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bench.reference.angles import wrap180, wrap360
+
 if TYPE_CHECKING:
     from bench.reference.samples import SampleSet
 
@@ -31,13 +33,6 @@ def _vec(v: ArrayLike) -> Array:
     if a.shape[-1] != 3:
         raise ValueError(f"expected vectors with 3 components, got shape {a.shape}")
     return a
-
-
-def _wrap360(deg: Array) -> Array:
-    # np.mod(−1e−15, 360) is 360.0: an angle of 0 computed a rounding error below it
-    # would read 360 on one CPU and 0 on another; [0, 360) as documented
-    wrapped = np.mod(deg, 360.0)
-    return wrapped - 360.0 * (wrapped >= 360.0)
 
 
 def total(v: ArrayLike) -> Array:
@@ -63,7 +58,7 @@ def azimuth_deg(G: ArrayLike, B: ArrayLike) -> Array:
     gt = np.linalg.norm(G, axis=-1)
     num = gt * (gx * by - gy * bx)
     den = bz * (gx**2 + gy**2) - gz * (gx * bx + gy * by)
-    return _wrap360(np.degrees(np.arctan2(num, den)))
+    return wrap360(np.degrees(np.arctan2(num, den)))
 
 
 def dip_deg(G: ArrayLike, B: ArrayLike) -> Array:
@@ -81,14 +76,14 @@ def gravity_toolface_deg(G: ArrayLike) -> Array:
     accelerometers that report specific force (up) instead.
     """
     G = _vec(G)
-    return _wrap360(np.degrees(np.arctan2(G[..., 1], -G[..., 0])))
+    return wrap360(np.degrees(np.arctan2(G[..., 1], -G[..., 0])))
 
 
 def magnetic_toolface_deg(B: ArrayLike) -> Array:
     """Angle from magnetic north (projected on the tool's cross-section) to the x axis,
     clockwise looking down-hole: ``atan2(−By, Bx)``.  Used below about 5° inclination."""
     B = _vec(B)
-    return _wrap360(np.degrees(np.arctan2(-B[..., 1], B[..., 0])))
+    return wrap360(np.degrees(np.arctan2(-B[..., 1], B[..., 0])))
 
 
 def paper_heading_deg(B: ArrayLike) -> Array:
@@ -99,12 +94,12 @@ def paper_heading_deg(B: ArrayLike) -> Array:
     errors are the same as the toolface's.
     """
     B = _vec(B)
-    return _wrap360(np.degrees(np.arctan2(B[..., 0], B[..., 1])))
+    return wrap360(np.degrees(np.arctan2(B[..., 0], B[..., 1])))
 
 
 def angle_diff_deg(a: ArrayLike, b: ArrayLike) -> Array:
     """Signed difference a − b wrapped to [−180, 180)."""
-    return np.mod(np.asarray(a, float) - np.asarray(b, float) + 180.0, 360.0) - 180.0
+    return wrap180(np.asarray(a, float) - np.asarray(b, float))
 
 
 def heading_vs_encoder_deg(revolutions: Sequence[SampleSet], K: ArrayLike,
