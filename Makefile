@@ -48,10 +48,10 @@ test: lint
 check: lint
 	$(PYTEST) $(PARALLEL) -m "not ($(SERIAL) or slow)"
 
-# Rewrite the console's SVG snapshots (tests/__snapshots__/) after a deliberate change to
+# Rewrite the console's SVG snapshots (tests/app/__snapshots__/) after a deliberate change to
 # the screens; look at them before committing.  Serial, so one process writes them.
 snapshots: install
-	$(PYTEST) -p no:xdist tests/test_console_snapshots.py --snapshot-update
+	$(PYTEST) -p no:xdist tests/app/test_console_snapshots.py --snapshot-update
 
 bench: install
 	$(BIN)/python -m pip install --quiet -e '.[test,benchmark]'

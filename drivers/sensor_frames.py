@@ -4,7 +4,7 @@ This module is the protocol definition both sides share: frame types, status bit
 codes, the payload layouts (``struct`` formats), the scales and the CRC.  The host driver
 decodes with it and the simulator (``sim_drivers/sensor_protocol.py``) encodes with it, so
 they cannot drift apart, and a mistake here would not show as a disagreement between them:
-``tests/test_protocol_definitions.py`` therefore pins it to the document's check value and
+``tests/drivers/test_protocol_definitions.py`` therefore pins it to the document's check value and
 example frames.
 
 The parser is incremental (bytes in, decoded items out, any chunking gives the same result)

@@ -3,7 +3,7 @@
 The wire format itself (frame types, status bits, error codes, payload layouts, scales and
 the CRC) is defined once, in ``drivers/sensor_frames.py``, and re-exported here, so the
 simulator and the host driver cannot disagree about it (``docs/sensor-sub-protocol.md`` is
-the contract; ``tests/test_protocol_definitions.py`` pins the shared definitions to it)::
+the contract; ``tests/drivers/test_protocol_definitions.py`` pins the shared definitions to it)::
 
     A5 5A | type u8 | len u8 | payload (len bytes) | crc u16 LE over sync..payload
 

@@ -4,7 +4,7 @@ stopped it (the driver, the device's watchdog, the hardware chain) is read from 
 simulator's motion model.  Faults are injected from a timer thread while the driver is
 inside a wait, as they would arrive in a real run.
 
-Host and simulator share the lock-step clock (``test_driver_turntable_bench``): a fault
+Host and simulator share the lock-step clock (``helpers/turntable_bench.py``): a fault
 lands at its simulated instant and the driver sees it at the poll that follows, in every
 run.  The tests whose point is wall time (Ctrl-C, how long a lost link takes to report,
 a late reply against a socket timeout) are marked ``realtime``.
@@ -20,7 +20,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from test_driver_turntable_bench import Later, SimBench, ready_driver
+from helpers.turntable_bench import Later, SimBench, ready_driver
 
 from bench.ports import Axis
 from drivers.modbus_link import Endpoint, LinkTiming

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
 SHORT = dict(seeds=1, population=8, iterations=30,
              sweep=("rate_deg_s=60", "magnet_positions=1"), drilling=("duration_s=5",))

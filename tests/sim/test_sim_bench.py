@@ -259,7 +259,7 @@ def test_the_thermal_drift_scenario_drifts_each_axis_by_its_own_coefficients() -
     """The shipped scenario: offset and scale per axis move with temperature as stated."""
     import numpy as np
 
-    path = Path(__file__).resolve().parents[1] / "sim_drivers/scenarios/thermal-drift.toml"
+    path = Path(__file__).resolve().parents[2] / "sim_drivers/scenarios/thermal-drift.toml"
     sc = load_scenario(path)
     assert sc.thermal.scale_tc_per_c == (-6e-4, 4e-4, 5e-4)
     physics = sc.physics()

@@ -4,7 +4,7 @@ the status panel, the progress and the plot, History, Results and the start conf
 No bench is opened (``autostart=False``): every screen is drawn from fixed state (the
 telemetry, the progress model, the plot's feed, runs and results built here) on a frozen
 clock, so the SVG is the same on any machine.  Update with ``--snapshot-update`` and look
-at the result (``tests/__snapshots__/``) before committing it.
+at the result (``tests/app/__snapshots__/``) before committing it.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The simulated turntable against an independent, plain pymodbus client on real sockets.
 
 The simulator runs in its own thread and event loop, as a device would (the harness of
-``test_driver_turntable_bench``). The tests talk to it only through Modbus (the addresses
+``helpers/turntable_bench.py``). The tests talk to it only through Modbus (the addresses
 come from docs/turntable-modbus.md and are written out here rather than imported), except
 where the motion model's angles are checked directly.  The test's thread and the simulator
 share the lock-step clock: simulated time moves only while the test waits on it, so a
@@ -19,10 +19,10 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from helpers.turntable_bench import SimBench
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusIOException
 from pymodbus.framer import FramerType
-from test_driver_turntable_bench import SimBench
 
 from bench.reference.angles import wrap180
 from sim_drivers.clock import SimClock

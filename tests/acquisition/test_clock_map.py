@@ -3,7 +3,7 @@
 A lower-envelope fit takes its line from the hull vertices, and the points at either end of
 the device-time range are always vertices: before the robust pre-filter a single frame
 stamped 10¹⁹ µs took the rate from 0.02 to 9.9 × 10⁻¹⁴.  The clean fits themselves (latency
-jitter, brackets, drift) are tested in ``tests/test_driver_pairing.py``.
+jitter, brackets, drift) are tested in ``tests/acquisition/test_driver_pairing.py``.
 """
 
 from __future__ import annotations

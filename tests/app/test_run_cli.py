@@ -22,7 +22,7 @@ from bench.app.cli import main
 from bench.reference.samples import load_csv
 from bench.store import Store
 
-REPO = Path(__file__).resolve().parents[1]  # not the working directory: pytest runs anywhere
+REPO = Path(__file__).resolve().parents[2]  # not the working directory: pytest runs anywhere
 MAGBENCH = [sys.executable, "-m", "bench.app.cli"]
 
 
@@ -175,7 +175,7 @@ def test_no_turntable_at_the_configured_address_is_one_clear_line(tmp_path: Path
 def test_exit_codes_follow_the_status_and_the_verdict(tmp_path: Path) -> None:
     """0 for a finished run, 1 for a finished verification whose checks fail (stored as
     `finished FAIL`), 2 for bad input: the README's table, through ``main`` (which the
-    console script exits with: tests/test_cli.py)."""
+    console script exits with: tests/app/test_cli.py)."""
     lockstep = ("--sim", "--lockstep")
     fast_plan = ("--set", "tilts_deg=0,90", "--set", "reclamp_rolls_deg=90",
                  "--set", "reclamp_tilts_deg=45", "--set", "rate_deg_s=120")

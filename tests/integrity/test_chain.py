@@ -32,9 +32,9 @@ from bench.integrity.chain import (
 from bench.integrity.keys import KeySigner, KeyStore
 from bench.integrity.verification import verify_run
 from bench.store import RunRef, Store
-from tests.test_store import made_result, new_run, rows_of, write
+from tests.store.test_store import made_result, new_run, rows_of, write
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CA_PW, BENCH_PW = "ca-secret", "bench-secret"
 
 

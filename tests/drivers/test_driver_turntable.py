@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from test_driver_turntable_bench import SimBench, ready_driver
+from helpers.turntable_bench import SimBench, ready_driver
 
 from bench.ports import Axis, Direction, Turntable
 from bench.reference.angles import wrap180

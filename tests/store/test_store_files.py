@@ -36,7 +36,7 @@ from bench.run.store_subscriber import StoreSubscriber, is_full
 from bench.store import FREE_SPACE_MARGIN_BYTES, RunRef, Store
 from sim_drivers.datasets import full_attitude
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MAGBENCH = [sys.executable, "-m", "bench.app.cli"]
 
 

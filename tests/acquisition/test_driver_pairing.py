@@ -290,7 +290,7 @@ def check_pairing(bench: Bench, samples: list[Sample], recorder: AngleRecorder) 
 
     In real time the bound is measured from the polls' own brackets, so it widens with the
     machine's load while the truth stays inside it: these tests check the containment; the
-    figures of docs/timing.md are checked in lock-step (``tests/test_lockstep.py``)."""
+    figures of docs/timing.md are checked in lock-step (``tests/run/test_lockstep.py``)."""
     p = pair(samples, recorder)
     truth = np.array([bench.motion.angles_at(s.device_time_s)[0] for s in samples])
     err = wrap180(p.outer_deg - truth)

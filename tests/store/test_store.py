@@ -40,7 +40,7 @@ from bench.store import (
 )
 from sim_drivers.datasets import full_attitude
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture

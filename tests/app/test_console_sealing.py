@@ -10,7 +10,7 @@ import pytest
 from bench.integrity.keys import KeyStore
 from bench.integrity.verification import verify_run
 from bench.store import Store
-from tests.test_console import (
+from tests.app.test_console import (
     WHOLE_SWEEP,
     answer,
     dialog_open,

@@ -30,7 +30,7 @@ from bench.reference.samples import SampleSet
 from bench.store import Store
 from reports import plots
 from reports.html_report import completed_segments, render_run_report
-from tests.test_certificate import SHORT_CALIBRATION
+from tests.certification.test_certificate import SHORT_CALIBRATION
 
 SWEEP_FIGURES = {"circle", "field", "heading", "convergence", "coverage"}
 MP_FIGURES = {"field", "coverage"}

@@ -30,7 +30,7 @@ from sim_drivers.clock import SimClock
 from sim_drivers.motion import MotionModel
 from sim_drivers.turntable_server import TurntableSimulator
 
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 SENSOR_DOC = (DOCS / "sensor-sub-protocol.md").read_text(encoding="utf-8")
 TABLE_DOC = (DOCS / "turntable-modbus.md").read_text(encoding="utf-8")
 

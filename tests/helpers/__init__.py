@@ -1,0 +1,1 @@
+"""Shared test harnesses and helpers (not tests): imported as ``helpers.NAME``."""
