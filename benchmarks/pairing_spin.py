@@ -10,7 +10,8 @@ the sample's own time.  The error depends on how late the machine's load makes t
 and the reads, so it is a figure of the machine, not a test's verdict: the tests assert only
 that the truth lies inside each sample's own bound
 (``tests/acquisition/test_driver_pairing.py``), and the figure without load, in lock-step.
-TARGET lines (``benchmarks/targets.py``): the worst error over the runs against docs/timing.md's 2°, and the truth inside every bound.
+TARGET lines (``benchmarks/targets.py``): the worst error over the runs against
+docs/timing.md's 2°, and the truth inside every bound.
 """
 
 from __future__ import annotations
