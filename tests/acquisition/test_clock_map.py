@@ -90,7 +90,7 @@ def test_the_online_map_is_robust_too():
 def test_collinear_points_are_never_hull_vertices_whatever_the_rounding():
     """Points on a line in exact arithmetic (0.1·x is not exact in binary) come out at ±
     rounding from the chord: none is a vertex, so the hull does not depend on the CPU."""
-    from bench.clock_map import envelope_line, lower_hull
+    from bench.acquisition.clock_map import envelope_line, lower_hull
 
     x = np.arange(1000.0) * 0.05
     y = 0.1 * x + 3.0
