@@ -1,7 +1,7 @@
 """The simulated turntable against an independent, plain pymodbus client on real sockets.
 
 The simulator runs in its own thread and event loop, as a device would (the harness of
-``test_driver_turntable_bench``). The tests talk to it only through Modbus (the addresses
+``helpers/turntable_bench.py``). The tests talk to it only through Modbus (the addresses
 come from docs/turntable-modbus.md and are written out here rather than imported), except
 where the motion model's angles are checked directly.  The test's thread and the simulator
 share the lock-step clock: simulated time moves only while the test waits on it, so a
@@ -19,11 +19,12 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from helpers.turntable_bench import SimBench
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusIOException
 from pymodbus.framer import FramerType
-from test_driver_turntable_bench import SimBench
 
+from bench.reference.angles import wrap180
 from sim_drivers.clock import SimClock
 from sim_drivers.motion import AxisId, Command, Degrade, Mode, MotionModel, Reject
 
@@ -158,7 +159,7 @@ def exc_code(r: Any) -> int | None:
 
 def pos_close(a: float, b: float, tol: float = 1e-3) -> bool:
     """Angles equal modulo 360."""
-    return abs((a - b + 180.0) % 360.0 - 180.0) <= tol
+    return abs(wrap180(a - b)) <= tol
 
 
 # --- identity, status, heartbeat ------------------------------------------------------------
