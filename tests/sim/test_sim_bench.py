@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 import serial
+from helpers.oracle import crc16, sensor_frame
 from pymodbus.client import ModbusTcpClient
 
 from bench.clock import LockstepClock
@@ -35,18 +36,7 @@ from sim_drivers.scenario import load_scenario
 MAGBENCH = [sys.executable, "-m", "bench.app.cli"]
 
 
-def crc16_modbus(data: bytes) -> int:
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
-    return crc
-
-
-def frame(kind: int, payload: bytes) -> bytes:
-    body = b"\xa5\x5a" + bytes([kind, len(payload)]) + payload
-    return body + struct.pack("<H", crc16_modbus(body))
+frame = sensor_frame  # the document's frame, from the independent oracle
 
 
 class SimProcess:
@@ -138,7 +128,7 @@ def test_the_sensor_sub_streams_checked_frames_on_its_serial_path(sim: SimProces
                 if len(buf) < i + 6 + n:
                     break
                 raw = buf[i:i + 6 + n]
-                assert crc16_modbus(raw[:-2]) == struct.unpack("<H", raw[-2:])[0]
+                assert crc16(raw[:-2]) == struct.unpack("<H", raw[-2:])[0]
                 if raw[2] == 0x01:
                     data_frames.append(raw)
                 buf = buf[i + 6 + n:]

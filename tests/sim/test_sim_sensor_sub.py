@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 import serial
+from helpers.oracle import crc16, sensor_frame
 
 from bench.clock import Clock, LockstepClock
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, ReferenceField, model_field
@@ -53,18 +54,7 @@ STATE_FMT = struct.Struct("<BBHI")  # token, streaming, rate, next_seq
 STREAM_START, RATE_CHANGED, WARMING_UP = 0x0010, 0x0008, 0x0001
 
 
-def crc16_bitwise(data: bytes) -> int:
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
-    return crc
-
-
-def frame(ftype: int, payload: bytes) -> bytes:
-    body = SYNC + bytes((ftype, len(payload))) + payload
-    return body + struct.pack("<H", crc16_bitwise(body))
+frame = sensor_frame  # the document's frame, from the independent oracle
 
 
 def data_fields(payload: bytes) -> dict:
@@ -168,7 +158,7 @@ class RawReader:
                 continue
             if len(buf) < n + 6:
                 return out
-            if crc16_bitwise(bytes(buf[:n + 4])) != buf[n + 4] | buf[n + 5] << 8:
+            if crc16(bytes(buf[:n + 4])) != buf[n + 4] | buf[n + 5] << 8:
                 self.crc_failures += 1
                 del buf[:1]
                 continue
@@ -217,16 +207,16 @@ def seq_gaps(seqs: list[int]) -> int:
 # --- protocol module -----------------------------------------------------------------
 
 def test_crc_matches_the_standard_check_value_and_a_bitwise_crc():
-    assert sp.crc16_modbus(b"123456789") == 0x4B37 == crc16_bitwise(b"123456789")
+    assert sp.crc16_modbus(b"123456789") == 0x4B37 == crc16(b"123456789")
     data = np.random.default_rng(3).integers(0, 256, 500, dtype=np.uint8).tobytes()
-    assert sp.crc16_modbus(data) == crc16_bitwise(data)
+    assert sp.crc16_modbus(data) == crc16(data)
 
 
 def test_data_frame_bytes_sit_at_the_documented_offsets():
     raw = sp.encode_data(0xDEADBEEF, 123_456_789_012, [0.0123, -9.80665, 1.5],
                          [45.06, -26.12, 49.42], 29.87, sp.Status.WARMING_UP)
     assert len(raw) == 46 and raw[:4] == bytes((0xA5, 0x5A, 0x01, 40))
-    assert struct.unpack_from("<H", raw, 44)[0] == crc16_bitwise(raw[:44])
+    assert struct.unpack_from("<H", raw, 44)[0] == crc16(raw[:44])
     f = data_fields(raw[4:44])
     assert (f["seq"], f["t_us"], f["status"]) == (0xDEADBEEF, 123_456_789_012, WARMING_UP)
     assert struct.unpack_from("<3i3ih", raw, 16) == (12300, -9806650, 1500000, 45060, -26120,

@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import pytest
 import serial
+from helpers.oracle import crc16_bytes, rtu_frame
 
 from drivers.register_map import DEFAULT_MAP_PATH, RegisterMap, load_map
 from sim_drivers.bench import SimulatedBench
@@ -156,18 +157,7 @@ class MbapClient:
 # --- a Modbus RTU client by hand (over TCP, or on the pty) ------------------------------
 
 
-def crc16(data: bytes) -> bytes:
-    """Modbus CRC-16 (polynomial 0xA001, start 0xFFFF), low byte first on the line."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
-    return crc.to_bytes(2, "little")
-
-
-def rtu(pdu: bytes, unit: int = 1) -> bytes:
-    return bytes([unit]) + pdu + crc16(bytes([unit]) + pdu)
+rtu = rtu_frame  # the Modbus RTU frame, from the independent oracle
 
 
 def rtu_reply_size(buf: bytes) -> int:
@@ -235,7 +225,7 @@ class RtuClient:
                 raise AssertionError(f"no RTU reply within {TIMEOUT_S} s: {self.buf.hex()}")
             self.buf += self._read(remaining)
         frame, self.buf = self.buf[:size], self.buf[size:]
-        assert crc16(frame[:-2]) == frame[-2:], frame.hex()
+        assert crc16_bytes(frame[:-2]) == frame[-2:], frame.hex()
         return frame[0], frame[1:-2]
 
     def ask(self, pdu: bytes, unit: int = 1) -> bytes:
