@@ -1,4 +1,4 @@
-"""The sensor sub's wire format (``docs/sensor-sub-protocol.md``, version 1) and the host's codec.
+"""The sensor sub's wire format (``docs/sensor-sub-protocol.md``, version 2) and the host's codec.
 
 This module is the protocol definition both sides share: frame types, status bits, error
 codes, the payload layouts (``struct`` formats), the scales and the CRC.  The host driver
@@ -27,7 +27,8 @@ from functools import lru_cache
 from typing import NamedTuple
 
 BAUD = 115200  # 8N1, no flow control
-PROTOCOL_VERSION = 1  # what IDENTITY reports
+PROTOCOL_VERSION = 2  # what IDENTITY reports (a version-1 sub has no calibration commands)
+CAL_PROTOCOL_VERSION = 2  # the first version with WRITE_CAL, COMMIT_CAL, READ_CAL, SET_OUTPUT
 ALLOWED_RATES_HZ = (1, 5, 10, 20, 50, 100)  # SET_RATE refuses others with INVALID_RATE
 
 SYNC = b"\xa5\x5a"
@@ -49,11 +50,19 @@ class FrameType(IntEnum):
     START = 0x12
     STOP = 0x13
     SET_RATE = 0x14
+    WRITE_CAL = 0x15
+    COMMIT_CAL = 0x16
+    READ_CAL = 0x17
+    SET_OUTPUT = 0x18
     PONG = 0x90
     IDENTITY = 0x91
     STARTED = 0x92
     STOPPED = 0x93
     RATE_SET = 0x94
+    CAL_WRITTEN = 0x95
+    CAL_COMMITTED = 0x96
+    CAL_DATA = 0x97
+    OUTPUT_SET = 0x98
     ERROR = 0xE0
 
 
@@ -65,6 +74,7 @@ class Status(IntFlag):
     ACCEL_OVERRANGE = 0x0004  # an accelerometer axis clipped at its range
     RATE_CHANGED = 0x0008  # first frame at a new output rate
     STREAM_START = 0x0010  # first frame after START
+    CORRECTED = 0x0020  # B is the sub's corrected output K(m − b), not the raw reading
 
 
 class ErrorCode(IntEnum):
@@ -73,17 +83,44 @@ class ErrorCode(IntEnum):
     UNKNOWN_COMMAND = 0x01
     BAD_LENGTH = 0x02
     INVALID_RATE = 0x03
+    CAL_RANGE = 0x04
+    CAL_STAGE = 0x05
+    CAL_CRC = 0x06
+    CAL_INVALID = 0x07
+    CAL_SERIAL = 0x08
+    INVALID_MODE = 0x09
+    NO_CAL = 0x0A
+
+
+class CalState(IntEnum):
+    """What READ_CAL says of the active calibration block."""
+
+    VALID = 0
+    NONE = 1  # no block was ever committed
+    INVALID = 2  # the stored block fails its CRC (the non-volatile memory is corrupted)
+
+
+class OutputMode(IntEnum):
+    """SET_OUTPUT's mode: what a data frame's B carries."""
+
+    RAW = 0
+    CORRECTED = 1
 
 
 _F = FrameType
-COMMANDS = (_F.PING, _F.IDENTIFY, _F.START, _F.STOP, _F.SET_RATE)
+CAL_COMMANDS = (_F.WRITE_CAL, _F.COMMIT_CAL, _F.READ_CAL, _F.SET_OUTPUT)  # version 2
+COMMANDS = (_F.PING, _F.IDENTIFY, _F.START, _F.STOP, _F.SET_RATE, *CAL_COMMANDS)
 _STATE_REPLY_TYPES = (_F.PONG, _F.STARTED, _F.STOPPED, _F.RATE_SET)
 
 # The same values as plain ints: the names the driver uses, and what the parser compares.
 DATA, IDENTITY, ERROR = int(_F.DATA), int(_F.IDENTITY), int(_F.ERROR)
-PING, IDENTIFY, START, STOP, SET_RATE = map(int, COMMANDS)
+PING, IDENTIFY, START, STOP, SET_RATE, WRITE_CAL, COMMIT_CAL, READ_CAL, SET_OUTPUT = \
+    map(int, COMMANDS)
 PONG, STARTED, STOPPED, RATE_SET = map(int, _STATE_REPLY_TYPES)
-WARMING_UP, MAG_OVERRANGE, ACCEL_OVERRANGE, RATE_CHANGED, STREAM_START = map(int, Status)
+CAL_WRITTEN, CAL_COMMITTED, CAL_DATA, OUTPUT_SET = map(int, (
+    _F.CAL_WRITTEN, _F.CAL_COMMITTED, _F.CAL_DATA, _F.OUTPUT_SET))
+WARMING_UP, MAG_OVERRANGE, ACCEL_OVERRANGE, RATE_CHANGED, STREAM_START, CORRECTED = \
+    map(int, Status)
 STATE_REPLIES = frozenset((PONG, STARTED, STOPPED, RATE_SET))
 
 ERROR_NAMES = {int(c): c.name for c in ErrorCode}
@@ -96,12 +133,27 @@ IDENTITY_LAYOUT = struct.Struct("<B16s12s8sB")  # token, model, serial, firmware
 ERROR_LAYOUT = struct.Struct("<BBB")  # token, command, code
 SET_RATE_LAYOUT = struct.Struct("<BH")  # token, rate_hz
 TOKEN_LAYOUT = struct.Struct("<B")  # PING, IDENTIFY, START, STOP
+# Version 2, the calibration block's commands (fixed lengths: the length check stays a
+# resynchronisation check; a chunk's unused data bytes are sent as 0 and ignored)
+CAL_CHUNK = 56  # data bytes a WRITE_CAL or CAL_DATA frame carries at most
+WRITE_CAL_LAYOUT = struct.Struct(f"<BHB{CAL_CHUNK}s")  # token, offset, count, data
+COMMIT_CAL_LAYOUT = struct.Struct("<BHI")  # token, length, crc32
+READ_CAL_LAYOUT = struct.Struct("<BHB")  # token, offset, count
+SET_OUTPUT_LAYOUT = struct.Struct("<BB")  # token, mode
+CAL_WRITTEN_LAYOUT = struct.Struct("<BBHI")  # token, count, offset, crc32 of the chunk stored
+CAL_COMMITTED_LAYOUT = struct.Struct("<BHI")  # token, length, crc32 of the active block
+CAL_DATA_LAYOUT = struct.Struct(f"<BBHHB{CAL_CHUNK}s")  # token, state, length, offset, count, data
+OUTPUT_SET_LAYOUT = struct.Struct("<BBI")  # token, mode, crc32 of the active block (0: none)
 
 # Plain int keys: the parser looks up the type byte as it comes off the wire.
 PAYLOAD_LEN: dict[int, int] = {
     DATA: DATA_LAYOUT.size, **dict.fromkeys((PING, IDENTIFY, START, STOP), TOKEN_LAYOUT.size),
     SET_RATE: SET_RATE_LAYOUT.size, **dict.fromkeys(STATE_REPLIES, STATE_LAYOUT.size),
     IDENTITY: IDENTITY_LAYOUT.size, ERROR: ERROR_LAYOUT.size,
+    WRITE_CAL: WRITE_CAL_LAYOUT.size, COMMIT_CAL: COMMIT_CAL_LAYOUT.size,
+    READ_CAL: READ_CAL_LAYOUT.size, SET_OUTPUT: SET_OUTPUT_LAYOUT.size,
+    CAL_WRITTEN: CAL_WRITTEN_LAYOUT.size, CAL_COMMITTED: CAL_COMMITTED_LAYOUT.size,
+    CAL_DATA: CAL_DATA_LAYOUT.size, OUTPUT_SET: OUTPUT_SET_LAYOUT.size,
 }
 DATA_PAYLOAD_LEN = DATA_LAYOUT.size  # 40
 DATA_FRAME_LEN = HEADER_LEN + DATA_PAYLOAD_LEN + CRC_LEN  # 46
@@ -166,6 +218,29 @@ def encode_command(command: int, token: int = 0, rate_hz: int | None = None) -> 
     return encode_frame(command, TOKEN_LAYOUT.pack(token & 0xFF))
 
 
+def encode_write_cal(token: int, offset: int, data: bytes) -> bytes:
+    """WRITE_CAL: ``data`` (1 … 56 bytes) at ``offset`` of the staging area."""
+    if not 1 <= len(data) <= CAL_CHUNK or not 0 <= offset <= 0xFFFF:
+        raise ValueError(f"WRITE_CAL carries 1..{CAL_CHUNK} bytes at an offset 0..65535")
+    return encode_frame(WRITE_CAL, WRITE_CAL_LAYOUT.pack(token & 0xFF, offset, len(data),
+                                                         data))
+
+
+def encode_commit_cal(token: int, length: int, crc32: int) -> bytes:
+    """COMMIT_CAL: activate the staged block of ``length`` bytes whose CRC-32 is ``crc32``."""
+    return encode_frame(COMMIT_CAL, COMMIT_CAL_LAYOUT.pack(token & 0xFF, length, crc32))
+
+
+def encode_read_cal(token: int, offset: int, count: int) -> bytes:
+    """READ_CAL: ``count`` (0 … 56) bytes of the active block from ``offset``."""
+    return encode_frame(READ_CAL, READ_CAL_LAYOUT.pack(token & 0xFF, offset, count))
+
+
+def encode_set_output(token: int, mode: int) -> bytes:
+    """SET_OUTPUT: raw (0) or corrected (1) data frames."""
+    return encode_frame(SET_OUTPUT, SET_OUTPUT_LAYOUT.pack(token & 0xFF, mode))
+
+
 def encode_data(seq: int, t_us: int, g_ms2: tuple[float, float, float],
                 m_uT: tuple[float, float, float], temp_c: float, status: int = 0) -> bytes:
     """One data frame, values rounded to counts (for tests and benchmarks)."""
@@ -227,7 +302,63 @@ class ErrorReply:
         return ERROR_NAMES.get(self.code, f"code 0x{self.code:02X}")
 
 
-Reply = StateReply | IdentityReply | ErrorReply
+@dataclass(frozen=True)
+class CalWrittenReply:
+    """CAL_WRITTEN: the chunk as the sub stored it (its CRC-32, to compare with the host's)."""
+
+    token: int
+    count: int
+    offset: int
+    crc32: int
+
+    @property
+    def type(self) -> int:
+        return CAL_WRITTEN
+
+
+@dataclass(frozen=True)
+class CalCommittedReply:
+    """CAL_COMMITTED: the active block's length and CRC-32 after the commit."""
+
+    token: int
+    length: int
+    crc32: int
+
+    @property
+    def type(self) -> int:
+        return CAL_COMMITTED
+
+
+@dataclass(frozen=True)
+class CalDataReply:
+    """CAL_DATA: the active block's state and length, and ``data`` from ``offset``."""
+
+    token: int
+    state: int
+    length: int
+    offset: int
+    data: bytes
+
+    @property
+    def type(self) -> int:
+        return CAL_DATA
+
+
+@dataclass(frozen=True)
+class OutputSetReply:
+    """OUTPUT_SET: the output mode now and the CRC-32 of the block it applies (0: none)."""
+
+    token: int
+    mode: int
+    crc32: int
+
+    @property
+    def type(self) -> int:
+        return OUTPUT_SET
+
+
+Reply = (StateReply | IdentityReply | ErrorReply | CalWrittenReply | CalCommittedReply
+         | CalDataReply | OutputSetReply)
 Item = DataFrame | Reply
 
 
@@ -244,6 +375,15 @@ def _decode_reply(ftype: int, payload: bytes) -> Reply | None:
         return IdentityReply(token, _text(model), _text(serial), _text(firmware), version)
     if ftype == ERROR:
         return ErrorReply(*ERROR_LAYOUT.unpack(payload))
+    if ftype == CAL_WRITTEN:
+        return CalWrittenReply(*CAL_WRITTEN_LAYOUT.unpack(payload))
+    if ftype == CAL_COMMITTED:
+        return CalCommittedReply(*CAL_COMMITTED_LAYOUT.unpack(payload))
+    if ftype == CAL_DATA:
+        token, state, length, offset, count, data = CAL_DATA_LAYOUT.unpack(payload)
+        return CalDataReply(token, state, length, offset, data[:min(count, CAL_CHUNK)])
+    if ftype == OUTPUT_SET:
+        return OutputSetReply(*OUTPUT_SET_LAYOUT.unpack(payload))
     return None  # a type this host does not take (a later firmware's, or a command echoed)
 
 

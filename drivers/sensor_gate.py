@@ -42,7 +42,7 @@ SEQ_MOD = 2**32
 _HALF = 2**31
 STANDARD_GRAVITY = 9.80665
 _KNOWN_STATUS = int(sf.Status.WARMING_UP | sf.Status.MAG_OVERRANGE | sf.Status.ACCEL_OVERRANGE
-                    | sf.Status.RATE_CHANGED | sf.Status.STREAM_START)
+                    | sf.Status.RATE_CHANGED | sf.Status.STREAM_START | sf.Status.CORRECTED)
 
 # reasons a frame is rejected (the link counters are rejected_<reason>; crc is the parser's)
 CRC, RANGE, TIME, SEQ = "crc", "range", "time", "seq"

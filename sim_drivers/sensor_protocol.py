@@ -143,7 +143,7 @@ class Identity:
 
     model: str = "MAGSUB-3X"
     serial: str = "SIM-000000"
-    firmware: str = "1.0.0"
+    firmware: str = "2.0.0"  # "1.0.0" with protocol_version 1: a sub without calibration
     protocol_version: int = PROTOCOL_VERSION
 
 

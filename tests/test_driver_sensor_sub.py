@@ -148,7 +148,7 @@ def test_parser_decodes_data_and_every_reply_at_the_documented_offsets():
     np.testing.assert_allclose(data.m_uT, [45.06, -26.12, 49.42], atol=1e-12)
     assert data.temp_c == pytest.approx(29.87, abs=1e-12)
     assert stopped == sf.StateReply(sf.STOPPED, 5, False, 50, 2**32 - 1)
-    assert ident == sf.IdentityReply(6, "MAGSUB-3X", "SIM-000042", "1.0.0", 1)
+    assert ident == sf.IdentityReply(6, "MAGSUB-3X", "SIM-000042", "2.0.0", 2)
     assert (err.token, err.command, err.code_name) == (7, sf.SET_RATE, "INVALID_RATE")
     assert parser.stats == sf.ParserStats(frames_good=4)
 
@@ -288,7 +288,7 @@ def test_gate_counts_gaps_drops_repeats_and_wraps_at_32_bits():
 
 def test_identify_ping_start_stop_and_rate(make_sub):
     sim, sub = make_sub(seed=7)
-    assert sub.identify() == SensorIdentity("MAGSUB-3X", "SIM-000007", "1.0.0", 1)
+    assert sub.identify() == SensorIdentity("MAGSUB-3X", "SIM-000007", "2.0.0", 2)
     state = sub.ping()
     assert (state.streaming, state.rate_hz, state.next_seq) == (False, 20, 0)
     assert sub.set_rate(50).rate_hz == 50 and sim.rate_hz == 50

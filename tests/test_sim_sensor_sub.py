@@ -282,9 +282,9 @@ def test_identify_and_ping_replies_and_no_data_before_start(make_sub):
     before, payload = rd.reply(IDENTITY)
     assert before == []
     token, model, serial_no, firmware, version = struct.unpack("<B16s12s8sB", payload)
-    assert (token, version) == (0x2A, 1)
+    assert (token, version) == (0x2A, 2)
     assert [s.rstrip(b"\0") for s in (model, serial_no, firmware)] == [
-        b"MAGSUB-3X", b"SIM-000007", b"1.0.0"]
+        b"MAGSUB-3X", b"SIM-000007", b"2.0.0"]
     rd.send(PING, b"\x09")
     before, payload = rd.reply(PONG)
     assert before == [] and STATE_FMT.unpack(payload) == (9, 0, 20, 0)
