@@ -26,6 +26,7 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import serial
 
@@ -314,18 +315,43 @@ class SensorSub:
         reply raises ``SensorCommandError``)."""
         return self._state(sf.SET_RATE, rate_hz)
 
+    # --- protocol version 2: the calibration block and the corrected output ----------------
+
+    def write_cal(self, offset: int, data: bytes) -> sf.CalWrittenReply:
+        """WRITE_CAL: ``data`` (1 … 56 bytes) into the staging area at ``offset``; the reply
+        carries the CRC-32 of the chunk as the sub stored it."""
+        return self._cal(sf.WRITE_CAL, lambda t: sf.encode_write_cal(t, offset, data))
+
+    def commit_cal(self, length: int, crc32: int) -> sf.CalCommittedReply:
+        """COMMIT_CAL: the sub checks the staged block and only then makes it active."""
+        return self._cal(sf.COMMIT_CAL, lambda t: sf.encode_commit_cal(t, length, crc32))
+
+    def read_cal(self, offset: int, count: int) -> sf.CalDataReply:
+        """READ_CAL: the active block's state and length, and ``count`` bytes from it."""
+        return self._cal(sf.READ_CAL, lambda t: sf.encode_read_cal(t, offset, count))
+
+    def set_output(self, corrected: bool) -> sf.OutputSetReply:
+        """SET_OUTPUT: data frames carry the sub's corrected output K(m − b), or raw."""
+        mode = sf.OutputMode.CORRECTED if corrected else sf.OutputMode.RAW
+        return self._cal(sf.SET_OUTPUT, lambda t: sf.encode_set_output(t, mode))
+
+    def _cal(self, command: int, encode: Callable[[int], bytes]) -> Any:
+        return self._command(command, encode=encode)
+
     def _state(self, command: int, rate_hz: int | None = None) -> DeviceState:
         r = self._command(command, rate_hz)
         assert isinstance(r, sf.StateReply)
         return DeviceState(r.streaming, r.rate_hz, r.next_seq)
 
-    def _command(self, command: int, rate_hz: int | None = None) -> sf.Reply:
+    def _command(self, command: int, rate_hz: int | None = None,
+                 encode: Callable[[int], bytes] | None = None) -> sf.Reply:
         name = sf.COMMAND_NAMES[command]
         with self._cmd_lock:
             self._check_open()
             self._token = self._token % 255 + 1  # 1..255; the same token for every retry
             pending = _Pending(command, self._token)
-            frame = sf.encode_command(command, pending.token, rate_hz)
+            frame = encode(pending.token) if encode is not None else \
+                sf.encode_command(command, pending.token, rate_hz)
             with self._cond:
                 self._pending = pending
             try:

@@ -14,10 +14,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 from bench.clock import DEVICE, Clock, ClockThread, sleep_until
 from bench.errors import UserInputError
+from sim_drivers import sensor_protocol as sp
 from sim_drivers.clock import SimClock
 from sim_drivers.loop_thread import LoopThread
 from sim_drivers.motion import MotionModel
@@ -40,10 +42,13 @@ class BenchAddresses:
 
 
 class SimulatedBench:
-    """Start with ``start()`` (or ``with``); everything stops on ``close()``."""
+    """Start with ``start()`` (or ``with``); everything stops on ``close()``.  ``state_dir``:
+    where the sub keeps its calibration block, a file per serial, across benches (None: in
+    memory, for this bench's life)."""
 
     def __init__(self, scenario: Scenario | None = None, *, speed: float | None = None,
-                 clock: Clock | None = None, modbus_port: int = 0, rtu: bool = False) -> None:
+                 clock: Clock | None = None, modbus_port: int = 0, rtu: bool = False,
+                 state_dir: Path | None = None) -> None:
         self.scenario = scenario or Scenario()
         if clock is None:
             clock = SimClock(self.scenario.speed if speed is None else speed)
@@ -61,7 +66,10 @@ class SimulatedBench:
         self.sensor = SensorSubSimulator(
             self.clock, self.motion, self.physics, rate_hz=sc.rate_hz, seed=sc.seed,
             autostart=sc.autostart, drop_probability=sc.drop_probability,
-            corrupt_probability=sc.corrupt_probability)
+            corrupt_probability=sc.corrupt_probability, state_dir=state_dir,
+            cal_binary32=sc.cal_binary32,
+            identity=sp.Identity(serial=f"SIM-{sc.seed:06d}", protocol_version=sc.protocol_version,
+                                 firmware=f"{sc.protocol_version}.0.0"))
         self.addresses: BenchAddresses | None = None
         self._closing = clock.event()
         self._fault_thread: ClockThread | None = None

@@ -19,6 +19,8 @@ mounting and faults.  Every section and key is optional; no file gives the defau
     mag_noise_uT = 0.05
     accel_noise_ms2 = 0.002
     outer_zero_true_bearing_deg = 0.0
+    protocol_version = 2            # 1: a sub without the calibration commands
+    cal_storage = "binary64"        # or "binary32": the sub rounds a loaded block (EEPROM)
 
     [mount]                         # sim_drivers.sensor_physics.Mounting
     along_outer = "+z"
@@ -79,7 +81,7 @@ _TOP = {"speed", "seed", "lab", "sensor", "mount", "thermal", "accel", "quantisa
         "magnets", "magnet_moves", "faults", "turntable_faults"}
 _LAB = {"lat_deg", "lon_deg", "alt_m", "date", "field_uT", "dip_deg", "declination_deg"}
 _SENSOR = {"rate_hz", "autostart", "K", "b", "mag_noise_uT", "accel_noise_ms2",
-           "outer_zero_true_bearing_deg"}
+           "outer_zero_true_bearing_deg", "protocol_version", "cal_storage"}
 _MOVE = {"t_s", "magnet", "position_m", "moment_Am2"}
 _FAULTS = {"serial_drop_probability", "serial_corrupt_probability", "stuck_axis"}
 _TABLE_FAULT = {"t_s", "fault", "axis", "duration_s"}
@@ -105,6 +107,8 @@ class Scenario:
     reference: ReferenceField | None = None  # None: WMM at the lab, today
     rate_hz: int = 20
     autostart: bool = False
+    protocol_version: int = 2  # the sub's (IDENTITY); 1 has no calibration commands
+    cal_binary32: bool = False  # the sub stores a loaded block as binary32
     errors: SensorErrors = field(default_factory=SensorErrors)
     outer_zero_true_bearing_deg: float = 0.0
     mounting: Mounting = field(default_factory=Mounting)
@@ -174,6 +178,13 @@ def scenario_from_dict(doc: dict[str, Any]) -> Scenario:
     sc.rate_hz = int(sensor.get("rate_hz", sc.rate_hz))
     sc.autostart = bool(sensor.get("autostart", False))
     sc.outer_zero_true_bearing_deg = float(sensor.get("outer_zero_true_bearing_deg", 0.0))
+    sc.protocol_version = int(sensor.get("protocol_version", 2))
+    if sc.protocol_version not in (1, 2):
+        raise ValueError(f"[sensor] protocol_version must be 1 or 2, got {sc.protocol_version}")
+    storage = sensor.get("cal_storage", "binary64")
+    if storage not in ("binary64", "binary32"):
+        raise ValueError(f"[sensor] cal_storage must be binary64 or binary32, got {storage!r}")
+    sc.cal_binary32 = storage == "binary32"
     errors = SensorErrors()
     K = np.asarray(sensor.get("K", errors.K), float)
     b = np.asarray(sensor.get("b", errors.b), float)

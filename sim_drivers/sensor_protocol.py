@@ -24,7 +24,13 @@ from drivers.sensor_frames import (
     ALLOWED_RATES_HZ,
     B_LSB_UT,
     BAUD,
+    CAL_COMMANDS,
+    CAL_COMMITTED_LAYOUT,
+    CAL_DATA_LAYOUT,
+    CAL_PROTOCOL_VERSION,
+    CAL_WRITTEN_LAYOUT,
     COMMANDS,
+    COMMIT_CAL_LAYOUT,
     CRC_LEN,
     DATA_FRAME_LEN,
     DATA_HEADER,
@@ -34,15 +40,20 @@ from drivers.sensor_frames import (
     HEADER_LEN,
     IDENTITY_LAYOUT,
     MAX_PAYLOAD,
+    OUTPUT_SET_LAYOUT,
     PAYLOAD_LEN,
     PROTOCOL_VERSION,
+    READ_CAL_LAYOUT,
     STATE_LAYOUT,
     STATE_REPLIES,
     SYNC,
     TEMP_LSB_C,
+    WRITE_CAL_LAYOUT,
+    CalState,
     ErrorCode,
     ErrorReply,
     FrameType,
+    OutputMode,
     StateReply,
     Status,
     crc16_modbus,
@@ -51,8 +62,11 @@ from drivers.sensor_frames import (
 )
 
 __all__ = [
-    "ALLOWED_RATES_HZ", "B_LSB_UT", "BAUD", "COMMANDS", "CRC_LEN", "DATA_FRAME_LEN",
-    "DATA_LAYOUT",
+    "ALLOWED_RATES_HZ", "B_LSB_UT", "BAUD", "CAL_COMMANDS", "CAL_COMMITTED_LAYOUT",
+    "CAL_DATA_LAYOUT", "CAL_PROTOCOL_VERSION", "CAL_WRITTEN_LAYOUT", "COMMANDS",
+    "COMMIT_CAL_LAYOUT", "CRC_LEN", "DATA_FRAME_LEN", "DATA_LAYOUT", "OUTPUT_SET_LAYOUT",
+    "READ_CAL_LAYOUT", "WRITE_CAL_LAYOUT", "CalState", "OutputMode", "encode_cal_committed",
+    "encode_cal_data", "encode_cal_written", "encode_output_set",
     "G_LSB_MS2", "HEADER_LEN", "MAX_PAYLOAD", "PAYLOAD_LEN", "PROTOCOL_VERSION",
     "STATE_REPLIES", "SYNC", "TEMP_LSB_C", "DataFrame", "ErrorCode", "ErrorReply", "Frame",
     "FrameParser", "FrameType", "Identity", "StateReply", "Status", "crc16_modbus",
@@ -169,6 +183,27 @@ def encode_error(token: int, command: int, code: ErrorCode) -> bytes:
 def decode_error(frame: Frame) -> ErrorReply:
     token, command, code = ERROR_LAYOUT.unpack(frame.payload)
     return ErrorReply(token, command, ErrorCode(code))
+
+
+def encode_cal_written(token: int, count: int, offset: int, crc32: int) -> bytes:
+    return encode_frame(FrameType.CAL_WRITTEN, CAL_WRITTEN_LAYOUT.pack(token & 0xFF, count,
+                                                                       offset, crc32))
+
+
+def encode_cal_committed(token: int, length: int, crc32: int) -> bytes:
+    return encode_frame(FrameType.CAL_COMMITTED,
+                        CAL_COMMITTED_LAYOUT.pack(token & 0xFF, length, crc32))
+
+
+def encode_cal_data(token: int, state: CalState, length: int, offset: int,
+                    data: bytes) -> bytes:
+    """CAL_DATA: ``data`` from ``offset`` (empty unless the block is valid)."""
+    return encode_frame(FrameType.CAL_DATA, CAL_DATA_LAYOUT.pack(
+        token & 0xFF, state, length, offset if data else 0, len(data), data))
+
+
+def encode_output_set(token: int, mode: int, crc32: int) -> bytes:
+    return encode_frame(FrameType.OUTPUT_SET, OUTPUT_SET_LAYOUT.pack(token & 0xFF, mode, crc32))
 
 
 # --- stream parser -------------------------------------------------------------------

@@ -14,6 +14,13 @@ advances), a stuck magnetometer axis, a firmware reset without STARTED (numberin
 restart, streaming goes on), foreign bytes put on the line between frames, and unplug (the
 device end of the pty is closed, so the host's read raises ``SerialException``).  Counters
 let tests check a host's statistics exactly.
+
+Protocol version 2 (``identity.protocol_version``; 1 plays a sub without it): the calibration
+memory (``sensor_calmemory.CalMemory``: staging area, checked commit, the active block kept
+per serial in ``state_dir`` across a ``power_cycle``) and the corrected output.  Its faults:
+a power loss after the n-th chunk or before the commit (``power_loss``), a chunk stored with
+a bit flipped (``corrupt_next_chunk``), a corrupted non-volatile copy (``corrupt_stored_block``)
+and another sub on the line (``swap_sub``).
 """
 
 from __future__ import annotations
@@ -26,13 +33,15 @@ import time
 import tty
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
 import numpy as np
 
 from bench.clock import DEVICE, Clock, ClockThread, sleep_until
 from sim_drivers import sensor_protocol as sp
 from sim_drivers.clock import TableAngles, device_ticks
+from sim_drivers.sensor_calmemory import CalCommandError, CalMemory
 from sim_drivers.sensor_physics import SensorPhysics
 
 MAX_BATCH = 256  # frames sampled and written in one go when the emitter is late
@@ -163,7 +172,8 @@ class SensorSubSimulator:
                  rate_hz: int = 20, seed: int = 0, *, autostart: bool = False,
                  identity: sp.Identity | None = None, first_seq: int = 0,
                  drop_probability: float = 0.0, corrupt_probability: float = 0.0,
-                 byte_drop_probability: float = 0.0, write_timeout_s: float = 1.0) -> None:
+                 byte_drop_probability: float = 0.0, write_timeout_s: float = 1.0,
+                 state_dir: Path | None = None, cal_binary32: bool = False) -> None:
         if rate_hz not in sp.ALLOWED_RATES_HZ:
             raise ValueError(f"rate_hz must be one of {sp.ALLOWED_RATES_HZ}")
         self.clock, self.table = clock, table
@@ -171,6 +181,10 @@ class SensorSubSimulator:
         self.identity = identity or sp.Identity(serial=f"SIM-{seed:06d}")
         self.autostart = autostart
         self.write_timeout_s = write_timeout_s
+        self.state_dir, self.cal_binary32 = state_dir, cal_binary32
+        self.cal = CalMemory(self.identity.serial, state_dir, binary32=cal_binary32)
+        self._corrected = False  # SET_OUTPUT corrected (raw after power-up)
+        self._power_loss: tuple[str, int] | None = None  # ("chunks", n) or ("commit", 0)
         self._rate = rate_hz
         self._seq = first_seq % 2**32
         self._streaming = False
@@ -309,7 +323,44 @@ class SensorSubSimulator:
             else:
                 self._streaming = False
                 self._rate = 20
+                self._corrected = False
+            self.cal.power_up()  # the firmware restarts: its RAM (the staging area) is lost
             self._wake.set()
+
+    def power_cycle(self) -> None:
+        """Power off and on: a reset that comes up silent at 20 Hz, raw output, the staging
+        area lost and the active block read back from non-volatile memory."""
+        with self._lock:
+            self._power_cycle_locked()
+
+    def power_loss(self, after_chunks: int | None = None, before_commit: bool = False) -> None:
+        """Arm a power loss: after the ``after_chunks``-th WRITE_CAL is answered, or just
+        before the next COMMIT_CAL is handled (the sub is up again when it arrives)."""
+        with self._lock:
+            self._power_loss = ("commit", 0) if before_commit else ("chunks", int(after_chunks
+                                                                                   or 0))
+
+    def corrupt_next_chunk(self) -> None:
+        """The next WRITE_CAL's data is stored with one bit flipped (its CRC-16 held)."""
+        with self._lock:
+            self.cal.corrupt_next_chunk = True
+
+    def corrupt_stored_block(self) -> None:
+        """A bit of the non-volatile copy flips: after the next power-up READ_CAL says
+        invalid."""
+        with self._lock:
+            self.cal.corrupt_stored()
+
+    def swap_sub(self, serial: str) -> None:
+        """Another sub on the line: it answers with its own serial and calibration memory."""
+        with self._lock:
+            self.identity = replace(self.identity, serial=serial)
+            self.cal = CalMemory(serial, self.state_dir, binary32=self.cal_binary32)
+            self._corrected = False
+
+    @property
+    def corrected(self) -> bool:
+        return self._corrected
 
     def stick_axis(self, axis: int, value_uT: float | None = None) -> None:
         """Magnetometer ``axis`` freezes (see ``SensorPhysics.stick_axis``)."""
@@ -406,7 +457,11 @@ class SensorSubSimulator:
         status = (r.warming_up * sp.Status.WARMING_UP + r.mag_overrange * sp.Status.MAG_OVERRANGE
                   + r.accel_overrange * sp.Status.ACCEL_OVERRANGE).astype(np.int64)
         status[0] |= self._pending_flags
-        frames = sp.encode_data_batch(self._seq, t_us - self._clock0_us, r.g_ms2, r.m_uT,
+        m_uT = r.m_uT
+        if self._corrected and self.cal.block is not None:
+            m_uT = self._firmware_correction(r.m_uT, r.temp_c)
+            status |= sp.Status.CORRECTED
+        frames = sp.encode_data_batch(self._seq, t_us - self._clock0_us, r.g_ms2, m_uT,
                                       r.temp_c, status)
         self._pending_flags = 0
         self._seq = (self._seq + n) % 2**32
@@ -424,6 +479,12 @@ class SensorSubSimulator:
         self._n["frames_corrupted"] += len(np.unique(hit // sp.DATA_FRAME_LEN))
         self._n["frames_sent"] += len(kept)
         self._send(self._drop_bytes(data))
+
+    def _firmware_correction(self, m_uT: np.ndarray, temp_c: np.ndarray) -> np.ndarray:
+        """K(m − b) from the readings as the frame would carry them (1 nT, 0.01 °C)."""
+        m = np.clip(np.rint(np.asarray(m_uT) / sp.B_LSB_UT), -2**31, 2**31 - 1) * sp.B_LSB_UT
+        t = np.rint(np.asarray(temp_c) / sp.TEMP_LSB_C) * sp.TEMP_LSB_C
+        return self.cal.apply(m, t)
 
     def _corrupt(self, data: bytes) -> tuple[bytes, np.ndarray]:
         """Flip one bit in each byte hit; returns the bytes and the offsets hit.  The uniform
@@ -479,7 +540,8 @@ class SensorSubSimulator:
     def _handle(self, frame: sp.Frame) -> None:
         """Answer one host frame (lock held)."""
         token = frame.payload[0] if frame.payload else 0
-        if frame.type not in sp.COMMANDS:
+        v1_only = self.identity.protocol_version < sp.CAL_PROTOCOL_VERSION
+        if frame.type not in sp.COMMANDS or (v1_only and frame.type in sp.CAL_COMMANDS):
             if frame.type < 0x80:  # a host→device type that is no command (0x01 included)
                 self._reply_error(token, frame.type, sp.ErrorCode.UNKNOWN_COMMAND)
             return  # reply types echoed back (a loop-back cable): ignore
@@ -490,6 +552,13 @@ class SensorSubSimulator:
             return
         if command == sp.FrameType.IDENTIFY:
             self._reply(sp.encode_identity(token, self.identity))
+            return
+        if command in sp.CAL_COMMANDS:
+            try:
+                self._reply(self._calibration_command(command, token, frame.payload))
+            except CalCommandError as exc:
+                self._reply_error(token, command, exc.code)
+            self._power_loss_after(command)
             return
         if command == sp.FrameType.START:
             self._start_streaming()
@@ -504,6 +573,49 @@ class SensorSubSimulator:
             self._set_rate(rate)
         self._reply(sp.encode_state(sp.FrameType(command | 0x80), token, self._streaming,
                                     self._rate, self._seq))
+
+    def _calibration_command(self, command: sp.FrameType, token: int, payload: bytes) -> bytes:
+        """WRITE_CAL, COMMIT_CAL, READ_CAL or SET_OUTPUT: the reply (lock held)."""
+        cal = self.cal
+        if command == sp.FrameType.WRITE_CAL:
+            _, offset, count, data = sp.WRITE_CAL_LAYOUT.unpack(payload)
+            return sp.encode_cal_written(token, count, offset, cal.write(offset, count, data))
+        if command == sp.FrameType.COMMIT_CAL:
+            if self._power_loss == ("commit", 0):
+                self._power_loss = None
+                self._power_cycle_locked()
+            _, length, crc = sp.COMMIT_CAL_LAYOUT.unpack(payload)
+            return sp.encode_cal_committed(token, *cal.commit(length, crc))
+        if command == sp.FrameType.READ_CAL:
+            _, offset, count = sp.READ_CAL_LAYOUT.unpack(payload)
+            state, length, data = cal.read(offset, count)
+            return sp.encode_cal_data(token, state, length, offset, data)
+        mode = payload[1]
+        if mode not in tuple(sp.OutputMode):
+            raise CalCommandError(sp.ErrorCode.INVALID_MODE)
+        if mode == sp.OutputMode.CORRECTED and cal.block is None:
+            raise CalCommandError(sp.ErrorCode.NO_CAL)
+        self._corrected = mode == sp.OutputMode.CORRECTED
+        return sp.encode_output_set(token, mode, cal.active_crc if self._corrected else 0)
+
+    def _power_loss_after(self, command: sp.FrameType) -> None:
+        """An armed power loss after the n-th chunk: it strikes once that chunk is answered."""
+        if command != sp.FrameType.WRITE_CAL or self._power_loss is None or \
+                self._power_loss[0] != "chunks":
+            return
+        left = self._power_loss[1] - 1
+        self._power_loss = ("chunks", left) if left > 0 else None
+        if left <= 0:
+            self._power_cycle_locked()
+
+    def _power_cycle_locked(self) -> None:
+        """``power_cycle`` from the reader thread (lock held)."""
+        self._n["resets"] += 1
+        self._seq = 0
+        self._clock0_us = device_ticks(self.clock.now(), 1e6)
+        self._streaming, self._rate, self._corrected = False, 20, False
+        self.cal.power_up()
+        self._wake.set()
 
     def _reply_error(self, token: int, command: int, code: sp.ErrorCode) -> None:
         self._n["command_errors"] += 1

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from bench.acquisition.pairing import AngleRecorder
@@ -77,8 +78,10 @@ def maybe_simulated(config: BenchConfig, sim: bool, speed: float = SIM_SPEED,
         return
     from sim_drivers.bench import SimulatedBench
 
-    simbench = SimulatedBench(scenario, clock=clock) if isinstance(clock, LockstepClock) \
-        else SimulatedBench(scenario, speed=speed)
+    state_dir = sim_state_dir(config)
+    simbench = SimulatedBench(scenario, clock=clock, state_dir=state_dir) \
+        if isinstance(clock, LockstepClock) else \
+        SimulatedBench(scenario, speed=speed, state_dir=state_dir)
     addr = simbench.start()
     try:
         yield config.with_overrides(
@@ -88,6 +91,12 @@ def maybe_simulated(config: BenchConfig, sim: bool, speed: float = SIM_SPEED,
         ), simbench
     finally:
         simbench.close()
+
+
+def sim_state_dir(config: BenchConfig) -> Path:
+    """The simulated sub's non-volatile memory: a folder beside the configured store, so a
+    later ``--sim`` command finds the block an earlier one loaded."""
+    return Path(config.store.path).parent / "sim-state"
 
 
 @contextlib.contextmanager
