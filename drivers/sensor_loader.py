@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from bench.ports import FAULT
 from drivers import sensor_calblock as cb
 from drivers import sensor_frames as sf
-from drivers.sensor_sub import SensorError, SensorSub
+from drivers.sensor_sub import SensorCommandError, SensorError, SensorSub
 
 CHUNK_RETRIES = 2  # writes of a chunk after the first whose stored CRC differed
 
@@ -80,7 +80,16 @@ def load(sub: SensorSub, block: cb.CalBlock) -> LoadOutcome:
                                f"{CHUNK_RETRIES + 1} times (CRC-32 {reply.crc32:08X}, "
                                f"written {cb.crc32(data):08X}); nothing was committed")
     written_crc = cb.block_crc(raw)
-    committed = sub.commit_cal(len(raw), written_crc)
+    try:
+        committed = sub.commit_cal(len(raw), written_crc)
+    except SensorCommandError as exc:
+        if exc.code != sf.ErrorCode.CAL_STAGE:
+            raise
+        was = read_active(sub)
+        still = f"block {was.crc32:08X}" if was.block else was.state.name.lower()
+        raise CalLoadError(f"the sub lost the staged block before the commit (a power loss "
+                           f"or reset during the load): nothing was loaded, its active "
+                           f"calibration is still {still}; load again") from exc
     active = read_active(sub)
     if active.block is None:
         raise CalLoadError(f"after the commit the sub reports its block "

@@ -329,9 +329,8 @@ def test_a_power_loss_during_the_load_leaves_the_old_block(bench, after_chunks: 
     loader.load(sub, EXAMPLE)
     newer = dataclasses.replace(EXAMPLE, run_uid="R-20261222-0002", b=(1.0, 2.0, 3.0))
     sim.power_loss(after_chunks=after_chunks)
-    with pytest.raises(SensorCommandError, match="CAL_STAGE") as caught:
+    with pytest.raises(loader.CalLoadError, match=f"nothing was loaded.* still block {CRC:08X}"):
         loader.load(sub, newer)
-    assert caught.value.code == sf.ErrorCode.CAL_STAGE
     assert loader.read_active(sub).block == EXAMPLE
     assert loader.load(sub, newer).read_back == newer  # a second attempt loads it
 
@@ -339,7 +338,7 @@ def test_a_power_loss_during_the_load_leaves_the_old_block(bench, after_chunks: 
 def test_a_power_loss_before_the_commit_of_a_first_block_leaves_none(bench) -> None:
     sim, sub = bench()
     sim.power_loss(before_commit=True)
-    with pytest.raises(SensorCommandError, match="CAL_STAGE"):
+    with pytest.raises(loader.CalLoadError, match="still none"):
         loader.load(sub, EXAMPLE)
     assert loader.read_active(sub).state == sf.CalState.NONE
 
@@ -418,3 +417,99 @@ def twin_raw(samples: list, seed: int, rate_hz: int) -> list[np.ndarray]:
     r = SensorPhysics(reference=REF, seed=seed).sample(t_s, angles[:, 0], angles[:, 1])
     m = np.rint(r.m_uT / 1e-3) * 1e-3
     return [m[s.seq] for s in samples]
+
+
+# --- magbench tool load / read -----------------------------------------------------------------
+
+def tool_config(folder: Path) -> Path:
+    path = folder / "bench.toml"
+    path.write_text(f'[store]\npath = "{folder / "store.sqlite"}"\n')
+    return path
+
+
+def test_a_power_loss_during_a_tool_load_is_a_failed_run_and_nothing_loaded(
+        tmp_path: Path) -> None:
+    from bench.app.bench_factory import open_bench
+    from bench.app.runner import execute_on
+    from bench.app.tool_commands import ToolLoad, _NoOperator
+    from bench.config import load_config
+    from bench.store import Store
+
+    config = load_config(tool_config(tmp_path))
+    with Store.open(config.store.path) as store, \
+            open_bench(config, sim=True, lockstep=True) as bench:
+        def load() -> Any:
+            return execute_on(bench, ToolLoad(EXAMPLE, bench.sensor), {}, store,
+                              config.reference_field(), _NoOperator(), "tester",
+                              lambda m, f: None)
+        bench.sim.sensor.power_loss(after_chunks=2)
+        failed = load()
+        assert (failed.status, failed.verdict) == ("failed", "none")
+        assert "nothing was loaded" in failed.outcome and "still none" in failed.outcome
+        assert loader.read_active(bench.sensor).state == sf.CalState.NONE
+        loaded = load()  # loading again, as the operator is told to
+        assert (loaded.status, loaded.verdict) == ("finished", "pass")
+        assert loaded.results["block_crc"] == f"{CRC:08X}"
+        assert store.get_run(failed.run.uid).status == "failed"
+
+
+def test_tool_read_says_none_then_invalid_with_its_exit_codes(tmp_path: Path, capsys) -> None:
+    from bench.app import cli
+
+    config = tool_config(tmp_path)
+    assert cli.main(["tool", "read", "--sim", "--config", str(config)]) == 0
+    assert "no calibration block" in capsys.readouterr().out
+    state = tmp_path / "sim-state" / "SIM-000000.calblock"
+    state.parent.mkdir()
+    bad = bytearray(RAW)
+    bad[50] ^= 1
+    state.write_bytes(bytes(bad))
+    assert cli.main(["tool", "read", "--sim", "--config", str(config)]) == 1
+    assert "INVALID" in capsys.readouterr().out
+    state.write_bytes(RAW)
+    assert cli.main(["tool", "read", "--sim", "--config", str(config)]) == 0
+    out = capsys.readouterr().out
+    assert f"CRC-32 {CRC:08X}" in out and "R-20261222-0001" in out
+
+
+SHORT_CALIBRATION = ["--set", "tilts_deg=0,90", "--set", "reclamp_rolls_deg=90", "--set",
+                     "reclamp_tilts_deg=45", "--set", "rate_deg_s=120"]
+
+
+@pytest.mark.slow
+def test_tool_load_refuses_before_writing_then_loads_and_reads_back(tmp_path: Path,
+                                                                    capsys) -> None:
+    from bench.app import cli
+
+    config = str(tool_config(tmp_path))
+    assert cli.main(["run", "multi-position", "--sim", "--lockstep", "--config", config,
+                     "--operator", "t", *SHORT_CALIBRATION]) == 0
+    calibration = re.search(r"run (R-\d{8}-\d{4}): finished", capsys.readouterr().out)[1]
+    scenarios = {"v1": "[sensor]\nprotocol_version = 1\n", "other": "seed = 1\n",
+                 "b32": '[sensor]\ncal_storage = "binary32"\n'}
+    for name, text in scenarios.items():
+        (tmp_path / f"{name}.toml").write_text(text)
+
+    def tool(*args: str) -> tuple[int, str, str]:
+        code = cli.main(["tool", *args, "--sim", "--config", config])
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    load = ("load", calibration, "--operator", "t")
+    for scenario, words in (("v1", "speaks protocol 1"), ("other", "SIM-000001 is on the line")):
+        code, _, err = tool(*load, "--scenario", str(tmp_path / f"{scenario}.toml"))
+        assert code == 2 and words in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "sim-state" / "SIM-000000.calblock").exists()
+    code, _, err = tool("load", "TCL-2026-0001", "--operator", "t")
+    assert code == 2 and "no certificate" in err
+    code, out, _ = tool(*load)
+    assert code == 0 and "read back bit for bit" in out
+    loaded = re.search(r"run (R-\d{8}-\d{4})", out)[1]
+    code, _, err = tool("load", loaded, "--operator", "t")  # a tool-load run is no calibration
+    assert code == 2 and "tool-load run" in err
+    code, out, _ = tool("read")
+    assert code == 0 and f"calibration run {calibration}" in out
+    code, out, _ = tool(*load, "--scenario", str(tmp_path / "b32.toml"))
+    assert code == 0 and "within binary32 rounding" in out
+    code, out, _ = tool("read")
+    assert "stored as binary32" in out

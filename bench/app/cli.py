@@ -19,7 +19,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from bench import __version__
-from bench.app import report_commands, store_commands
+from bench.app import report_commands, store_commands, tool_commands
 from bench.app.key_commands import add_bench_key_options
 from bench.app.key_commands import add_parsers as add_key_parsers
 from bench.errors import DeviceUnavailable, StoreWriteError, Terminated, UserInputError
@@ -244,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     nightly.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
     nightly.set_defaults(func=cmd_nightly)
     add_key_parsers(sub)
+    tool_commands.add_parsers(sub)
     return parser
 
 
