@@ -29,7 +29,7 @@ from sim_drivers import sensor_protocol as sp
 from sim_drivers.sensor_physics import SensorPhysics
 from sim_drivers.sensor_sub import SensorSubSimulator
 
-DOC = (Path(__file__).resolve().parents[1] / "docs" / "sensor-sub-protocol.md").read_text(
+DOC = (Path(__file__).resolve().parents[2] / "docs" / "sensor-sub-protocol.md").read_text(
     encoding="utf-8")
 CAL_SECTION = DOC[DOC.index("## Calibration block (version 2)"):DOC.index("## Example frames")]
 EXAMPLE = cb.CalBlock(K=(1.02, 0.01, -0.005, 0.0, 0.98, 0.002, 0.004, -0.003, 1.01),
