@@ -21,7 +21,13 @@ import numpy as np
 import pytest
 
 from bench.acquisition.clock_map import ClockMap, fit_clock, lower_hull
-from bench.acquisition.pairing import AngleRecorder, AngleTrack, pair, sub_clock_fit
+from bench.acquisition.pairing import (
+    LATENCY_ALLOWANCE_S,
+    AngleRecorder,
+    AngleTrack,
+    pair,
+    sub_clock_fit,
+)
 from bench.clock import WALL_CLOCK, Clock, LockstepClock
 from bench.geomag import ReferenceField
 from bench.reference.angles import wrap180
@@ -285,13 +291,20 @@ def make_bench() -> Iterator:
         b.close()
 
 
-def check_pairing(bench: Bench, samples: list[Sample], recorder: AngleRecorder) -> np.ndarray:
+# what a shared, loaded machine's scheduling can add to the sub link's latency floor for a
+# whole short stream (the real-time test; see it)
+LOADED_LATENCY_ALLOWANCE_S = 10e-3
+
+
+def check_pairing(bench: Bench, samples: list[Sample], recorder: AngleRecorder,
+                  latency_allowance_s: float = LATENCY_ALLOWANCE_S) -> np.ndarray:
     """Every sample within its own bound, and enough of them at steady rate.
 
-    In real time the bound is measured from the polls' own brackets, so it widens with the
-    machine's load while the truth stays inside it: these tests check the containment; the
-    figures of docs/timing.md are checked in lock-step (``tests/run/test_lockstep.py``)."""
-    p = pair(samples, recorder)
+    In real time the table's side of the bound is measured from the polls' own brackets,
+    so it widens with the machine's load while the truth stays inside it: these tests
+    check the containment; the figures of docs/timing.md are checked in lock-step
+    (``tests/run/test_lockstep.py``)."""
+    p = pair(samples, recorder, latency_allowance_s=latency_allowance_s)
     truth = np.array([bench.motion.angles_at(s.device_time_s)[0] for s in samples])
     err = wrap180(p.outer_deg - truth)
     assert p.valid.all() and len(samples) > 50
@@ -338,4 +351,9 @@ def test_paired_angles_match_a_20_rad_s_spin_in_real_time(make_bench):
     bench = make_bench(100, speed=1.0)
     with bench.recorder() as rec:
         samples = bench.stream(rec, 1.6, 0.0, 1146.0)
-    check_pairing(bench, samples, rec)
+    # The sub's side is one-sided: its clock fit takes the earliest arrivals as the link's
+    # latency floor plus an allowance for what no arrival can show (1 ms, docs/timing.md).
+    # A reader thread that a loaded machine wakes late for the whole 1.6 s raises that floor
+    # unseen (beside two busy loops at load 8: 2.77° against a bound of 2.68°, 0.1 ms), so
+    # here the allowance is what a shared, loaded machine's scheduling can add: 10 ms.
+    check_pairing(bench, samples, rec, latency_allowance_s=LOADED_LATENCY_ALLOWANCE_S)
