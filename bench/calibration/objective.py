@@ -104,6 +104,11 @@ class PaperObjective:
         """Σ_k w_k |c·Φ_k| for each row c of ``coef`` (P×10 quadric coefficients), a
         cache-sized block of samples at a time (``chunks.py``): the (population × samples)
         product never exists whole."""
+        if self.n <= self.chunk:  # one block, the paper's size: no loop around it
+            r = self._block(len(coef), self.n)
+            np.matmul(coef, self._phi_t, out=r)
+            np.abs(r, out=r)
+            return r @ self.weights
         total = None
         for sl in spans(self.n, self.chunk):
             r = self._block(len(coef), sl.stop - sl.start)

@@ -186,7 +186,7 @@ class PolarObjective:
         self._penalty_offset = np.zeros(penalty.shape[1])
         self._penalty_offset[-1] = o.dot_ref
         self._penalty_scale = o._penalty_scale if o.penalty_weight else 0.0
-        self._feature_buffers: dict[int, tuple[Array, Array]] = {}
+        self._workspaces: dict[int, _PolarWorkspace] = {}
         self.evaluations = 0
 
     def __call__(self, population: Array) -> Array:
@@ -195,31 +195,46 @@ class PolarObjective:
             z = z[None, :]
         n = len(z)
         self.evaluations += n
-        A, P = polar_parts(z)
+        ws = self._workspaces.get(n)
+        if ws is None:
+            ws = self._workspaces[n] = _PolarWorkspace(n)
+        A, P = polar_parts(z, ws)
         beta = z[:, 9:]
-        P2 = np.matmul(P, P)
-        feat, d = self._buffers(n)
-        feat[:, :9] = P2.reshape(n, 9)
-        P2b = feat[:, 9:12]
-        np.einsum("pij,pj->pi", P2, beta, out=P2b)
-        feat[:, 12] = np.einsum("pi,pi->p", beta, P2b)
-        total = self.objective.absolute_sum(feat @ self._mapping)
+        # Every step writes into ``ws``: at 20 members an evaluation is a few dozen calls
+        # on tiny arrays, whose temporaries cost as much as their arithmetic (issue 20).
+        np.matmul(P, P, out=ws.P2)
+        np.einsum("pij,pj->pi", ws.P2, beta, out=ws.P2b)
+        np.einsum("pi,pi->p", beta, ws.P2b, out=ws.bP2b)
+        np.matmul(ws.features, self._mapping, out=ws.coef)
+        total = self.objective.absolute_sum(ws.coef)
         if self._penalty_scale:
-            d[:, :9] = A.reshape(n, 9)
-            np.einsum("pij,pj->pi", A, beta, out=d[:, 9:])
-            e = d @ self._penalty
+            np.einsum("pij,pj->pi", A, beta, out=ws.Ab)
+            e = np.matmul(ws.d, self._penalty, out=ws.e)
             e -= self._penalty_offset
-            total += self._penalty_scale * np.sqrt(np.einsum("pi,pi->p", e, e))
+            rms = np.einsum("pi,pi->p", e, e, out=ws.rms)
+            np.sqrt(rms, out=rms)
+            np.multiply(self._penalty_scale, rms, out=rms)
+            total += rms
         return total
 
-    def _buffers(self, rows: int) -> tuple[Array, Array]:
-        """The features (their last column 1) and the penalty's d, kept between calls."""
-        buffers = self._feature_buffers.get(rows)
-        if buffers is None:
-            buffers = self._feature_buffers[rows] = (np.empty((rows, 14)),
-                                                     np.empty((rows, 12)))
-            buffers[0][:, 13] = 1.0
-        return buffers
+
+class _PolarWorkspace:
+    """The buffers of one population size: ``polar_parts``' intermediates, the quadric
+    features (vec P², P²β, βᵀP²β, 1) and the penalty's d = (vec A, Aβ), whose views the
+    steps write into."""
+
+    def __init__(self, n: int) -> None:
+        self.length, self.theta, self.cos, self.sin, self.rms = np.empty((5, n))
+        self.k, self.abs_w = np.empty((2, n, 3))
+        self.R, self.term, self.P = np.empty((3, n, 9))
+        self.features = np.empty((n, 14))
+        self.features[:, 13] = 1.0
+        self.P2 = self.features[:, :9].reshape(n, 3, 3)
+        self.P2b, self.bP2b = self.features[:, 9:12], self.features[:, 12]
+        self.coef = np.empty((n, 10))
+        self.d = np.empty((n, 12))
+        self.A, self.Ab = self.d[:, :9].reshape(n, 3, 3), self.d[:, 9:]
+        self.e = np.empty((n, 13))
 
 
 _SKEW = np.zeros((3, 9))  # k @ _SKEW = vec [k]×
@@ -233,25 +248,35 @@ _EYE9 = np.eye(3).reshape(9)
 _TINY = np.finfo(float).tiny
 
 
-def polar_parts(z: Array) -> tuple[Array, Array]:
+def polar_parts(z: Array, ws: _PolarWorkspace | None = None) -> tuple[Array, Array]:
     """(A, P) for polar coordinates z (P×12): P = I + S and A = R(ω)P, with ω the cube
     [−1, 1]³ stretched radially onto the ball of radius π (|ω| = π‖z‖∞ about z/‖z‖₂) and
-    R by Rodrigues' formula, cos θ·I + sin θ·[k]× + (1 − cos θ)·kkᵀ."""
+    R by Rodrigues' formula, cos θ·I + sin θ·[k]× + (1 − cos θ)·kkᵀ.
+
+    Written into ``ws`` (views of its buffers are returned) or into a new workspace."""
     n = len(z)
+    ws = _PolarWorkspace(n) if ws is None else ws
     w = z[:, :3]
-    length = np.sqrt(np.einsum("pi,pi->p", w, w))
+    length = np.einsum("pi,pi->p", w, w, out=ws.length)
+    np.sqrt(length, out=length)
     np.maximum(length, _TINY, out=length)  # w = 0 (no rotation): k = 0
-    k = w / length[:, None]
-    theta = np.pi * np.maximum.reduce(np.abs(w), axis=1)
-    cos, sin = np.cos(theta), np.sin(theta)
-    R = (k[:, :, None] * k[:, None, :]).reshape(n, 9)
-    R *= (1.0 - cos)[:, None]
-    R += sin[:, None] * (k @ _SKEW)
-    R += cos[:, None] * _EYE9
-    P = z[:, 3:9] @ _SYM6
+    k = np.divide(w, length[:, None], out=ws.k)
+    theta = np.maximum.reduce(np.abs(w, out=ws.abs_w), axis=1, out=ws.theta)
+    np.multiply(np.pi, theta, out=theta)
+    cos, sin = np.cos(theta, out=ws.cos), np.sin(theta, out=ws.sin)
+    R = ws.R
+    np.multiply(k[:, :, None], k[:, None, :], out=R.reshape(n, 3, 3))
+    one_minus_cos = np.subtract(1.0, cos, out=ws.length)  # the length is spent
+    R *= one_minus_cos[:, None]
+    term = np.matmul(k, _SKEW, out=ws.term)
+    term *= sin[:, None]
+    R += term
+    np.multiply(cos[:, None], _EYE9, out=term)
+    R += term
+    P = np.matmul(z[:, 3:9], _SYM6, out=ws.P)
     P += _EYE9
     P = P.reshape(n, 3, 3)
-    return np.matmul(R.reshape(n, 3, 3), P), P
+    return np.matmul(R.reshape(n, 3, 3), P, out=ws.A), P
 
 
 def polar_to_white(z: Array) -> Array:
