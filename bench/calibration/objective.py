@@ -82,21 +82,33 @@ class PaperObjective:
         if pop.ndim == 1:
             pop = pop[None, :]
         self.evaluations += len(pop)
+        ws = self._workspace(len(pop))
         K = pop[:, :9].reshape(-1, 3, 3)
-        Kb = np.matmul(K, pop[:, 9:, None])[:, :, 0]
-        f = self._magnitude_term(K, Kb)
+        Kb = np.matmul(K, pop[:, 9:, None], out=ws.Kb)[:, :, 0]
+        f = self._magnitude_term(K, Kb, ws)
         if self.penalty_weight:
-            f += self._penalty_term(pop, Kb)
+            f += self._penalty_term(pop, Kb, ws)
         return f
 
-    def _magnitude_term(self, K: Array, Kb: Array) -> Array:
+    def _workspace(self, rows: int) -> _Workspace:
+        """The buffers of one population size, kept between calls: at 20 members the
+        temporaries of an evaluation cost as much as its arithmetic (issue 20)."""
+        spaces = self.__dict__.setdefault("_workspaces", {})
+        ws = spaces.get(rows)
+        if ws is None:
+            ws = spaces[rows] = _Workspace(rows, self._penalty_root.shape[1])
+        return ws
+
+    def _magnitude_term(self, K: Array, Kb: Array, ws: _Workspace) -> Array:
         # ‖Km − Kb‖² − F² = mᵀ(KᵀK)m − 2(KᵀKb)·m + ‖Kb‖² − F²
         Kt = K.transpose(0, 2, 1)
-        coef = np.empty((len(K), 10))
-        coef[:, :6] = np.matmul(Kt, K).reshape(-1, 9).take(_QUADRIC_INDEX, axis=1)
-        coef[:, 6:9] = np.matmul(Kt, Kb[:, :, None])[:, :, 0]
-        coef[:, 6:9] *= -2.0
-        coef[:, 9] = np.add.reduce(Kb * Kb, axis=1)
+        coef = ws.coef
+        np.matmul(Kt, K, out=ws.KtK).reshape(-1, 9).take(_QUADRIC_INDEX, axis=1,
+                                                         out=ws.quadratic)
+        coef[:, :6] = ws.quadratic
+        np.multiply(np.matmul(Kt, Kb[:, :, None], out=ws.KtKb)[:, :, 0], -2.0,
+                    out=coef[:, 6:9])
+        np.add.reduce(np.multiply(Kb, Kb, out=ws.Kb2), axis=1, out=coef[:, 9])
         coef[:, 9] -= self.field_uT**2
         return self.absolute_sum(coef)
 
@@ -127,15 +139,15 @@ class PaperObjective:
             block = blocks[(rows, width)] = np.empty((rows, width))
         return block
 
-    def _penalty_term(self, pop: Array, Kb: Array) -> Array:
-        d = np.empty((len(pop), 12))
+    def _penalty_term(self, pop: Array, Kb: Array, ws: _Workspace) -> Array:
+        d = ws.d
         d[:, :9] = pop[:, :9]
-        d[:, 9:] = -Kb
-        spread = d @ self._penalty_root
-        offset = d @ self._psi_mean
+        np.negative(Kb, out=d[:, 9:])
+        spread = np.matmul(d, self._penalty_root, out=ws.spread)
+        offset = np.matmul(d, self._psi_mean, out=ws.offset)
         offset -= self.dot_ref
         spread *= spread
-        mean_sq = np.add.reduce(spread, axis=1)
+        mean_sq = np.add.reduce(spread, axis=1, out=ws.mean_sq)
         offset *= offset
         mean_sq += offset
         np.sqrt(mean_sq, out=mean_sq)
@@ -158,3 +170,17 @@ class PaperObjective:
         wn = self.weights / self.weights.sum()
         rms = np.sqrt((dot * dot) @ wn)
         return mag + self._penalty_scale * rms
+
+
+class _Workspace:
+    """``PaperObjective``'s buffers for one population size (``_workspace``)."""
+
+    def __init__(self, n: int, root_columns: int) -> None:
+        self.Kb, self.KtKb = np.empty((2, n, 3, 1))
+        self.Kb2 = np.empty((n, 3))
+        self.KtK = np.empty((n, 3, 3))
+        self.quadratic = np.empty((n, 6))
+        self.coef = np.empty((n, 10))
+        self.d = np.empty((n, 12))
+        self.spread = np.empty((n, root_columns))
+        self.offset, self.mean_sq = np.empty((2, n))

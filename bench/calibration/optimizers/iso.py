@@ -123,9 +123,8 @@ class _Draws:
     # written on raw values as z_m' = a·x_m + c·x_n + d, then x_m' = lb_m + span_m·z_m';
     # rows not crossed get a = 1/span_m, c = 0, d = −lb_m/span_m, which leaves x_m as it is.
     flat_m: Array  # T×N: index of (row, m) in the flattened population
-    flat_n: Array  # T×N
-    coef_m: Array  # T×N: a
-    coef_n: Array  # T×N: c
+    flat_mn: Array  # T×2N: those of (row, m), then of (row, n)
+    coef_mn: Array  # T×2N: a, then c
     shift: Array  # T×N: d
     lb_m: Array  # T×N
     span_m: Array  # T×N
@@ -165,9 +164,8 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
         partner=(np.arange(n) + 1 + (u[:, :, 4] * (n - 1)).astype(int)) % n,
         horizontal_gain=gain,
         flat_m=rows + m_dim,
-        flat_n=rows + n_dim,
-        coef_m=coef_m,
-        coef_n=coef_n,
+        flat_mn=np.concatenate([rows + m_dim, rows + n_dim], axis=1),
+        coef_mn=np.concatenate([coef_m, coef_n], axis=1),
         shift=-coef_m * lb[m_dim] - coef_n * lb[n_dim],
         lb_m=lb[m_dim],
         span_m=span[m_dim],
@@ -205,38 +203,45 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     successor = np.roll(rows, -1)
     norm_sq = inv_span**2  # S and D are measured on dimensions normalised to [0, 1]
     history = np.empty(iterations)
+    # The loop is a few dozen operations on 20 × 12 arrays, each about a microsecond of
+    # dispatch: ``take`` rather than fancy indexing, ufuncs into the buffers below rather
+    # than temporaries (issue 20: the loop was as dear as the objective's arithmetic).
+    dz, dp, cand, partner, practice, step = np.empty((6, n, len(lb)))
+    s_sq, dist_sq = np.empty((2, n))
+    improved = np.empty(n, bool)
     for k in range(iterations):
         # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
         # random strictly better members, E_prey the best.
-        # (A loop of a few dozen operations on 20 × 12 arrays: ``take`` rather than fancy
-        # indexing, ufuncs and in-place updates rather than numpy's Python-level wrappers.)
         experts, best = experts_and_best(fx, draws.expert_u[k])
-        dz = x.take(successor, axis=0)
+        prey = x[best]
+        x.take(successor, axis=0, out=dz)
         dz -= x
         dz *= dz
-        dp = x[best] - x
+        np.subtract(prey, x, out=dp)
         dp *= dp
-        dist_sq = np.maximum(dp @ norm_sq, options.distance_floor)
-        intensity = draws.signed_r[k] * (dz @ norm_sq)
+        np.maximum(np.matmul(dp, norm_sq, out=dist_sq), options.distance_floor, out=dist_sq)
+        intensity = np.multiply(draws.signed_r[k], np.matmul(dz, norm_sq, out=s_sq),
+                                out=s_sq)
         intensity /= dist_sq
         np.minimum(intensity, cap, out=intensity)
         np.maximum(intensity, -cap, out=intensity)
-        cand = x.take(experts, axis=0)
-        cand += intensity[:, None] * x[best]
+        x.take(experts, axis=0, out=cand)
+        cand += np.multiply(intensity[:, None], prey, out=step)
         # (c) skill crossover: horizontal with a random other member (eq. 16) ...
-        partner = x.take(draws.partner[k], axis=0)
+        x.take(draws.partner[k], axis=0, out=partner)
         cand -= partner
         cand *= draws.horizontal_gain[k]
         cand += partner
         # ... and vertical between two dimensions of the same member (eq. 17).
         _vertical_crossover(cand, draws, k)
         # Members with r ≤ 0.5 practise instead (eq. 9).
-        practice = x * draws.practice_scale[k]
+        np.multiply(x, draws.practice_scale[k], out=practice)
         practice += draws.practice_shift[k]
         np.copyto(practice, cand, where=draws.explore[k])
-        cand = clip_(practice, lb, ub)
-        fc = objective(cand)
-        np.copyto(x, cand, where=(fc < fx)[:, None])  # greedy: keep the better of the two
+        clip_(practice, lb, ub)
+        fc = objective(practice)
+        np.less(fc, fx, out=improved)
+        np.copyto(x, practice, where=improved[:, None])  # greedy: keep the better of the two
         np.minimum(fx, fc, out=fx)
         evaluations += n
         history[k] = np.minimum.reduce(fx)
@@ -250,8 +255,11 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
 def _vertical_crossover(cand: Array, draws: _Draws, k: int) -> None:
     """Eq. 17 in place: on the chosen rows dimension m takes a blend with dimension n,
     computed on dimensions normalised to [0, 1] (coefficients prepared in ``_draw``)."""
-    blended = draws.coef_m[k] * cand.take(draws.flat_m[k])
-    blended += draws.coef_n[k] * cand.take(draws.flat_n[k])
+    n = len(cand)
+    terms = cand.take(draws.flat_mn[k])  # x_m of each row, then x_n
+    terms *= draws.coef_mn[k]
+    blended = np.add(terms[:n], terms[n:], out=terms[:n])
     blended += draws.shift[k]
     np.minimum(np.maximum(blended, 0.0, out=blended), 1.0, out=blended)
-    cand.put(draws.flat_m[k], draws.lb_m[k] + blended * draws.span_m[k])
+    blended *= draws.span_m[k]
+    cand.put(draws.flat_m[k], np.add(draws.lb_m[k], blended, out=blended))
