@@ -66,6 +66,10 @@ from bench.calibration.optimizers import ISOOptions
 from bench.calibration.params import PARAM_NAMES, paper_bounds
 
 Array = NDArray[np.float64]
+try:  # np.einsum's C core without its Python-level dispatch (1-2 µs a call, 5 a call here)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - numpy < 2 or a layout that moved it
+    _einsum = np.einsum
 SEARCHES = ("data", "paper")
 MISFIT_MARGIN = 10.0
 STRETCH_CAP, STRETCH_FLOOR = 1.0, 1e-3  # limits of the polar box's S half-width
@@ -198,20 +202,21 @@ class PolarObjective:
         ws = self._workspaces.get(n)
         if ws is None:
             ws = self._workspaces[n] = _PolarWorkspace(n)
+            ws.e_offset[:] = self._penalty_offset
         A, P = polar_parts(z, ws)
         beta = z[:, 9:]
         # Every step writes into ``ws``: at 20 members an evaluation is a few dozen calls
         # on tiny arrays, whose temporaries cost as much as their arithmetic (issue 20).
         np.matmul(P, P, out=ws.P2)
-        np.einsum("pij,pj->pi", ws.P2, beta, out=ws.P2b)
-        np.einsum("pi,pi->p", beta, ws.P2b, out=ws.bP2b)
+        _einsum("pij,pj->pi", ws.P2, beta, out=ws.P2b)
+        _einsum("pi,pi->p", beta, ws.P2b, out=ws.bP2b)
         np.matmul(ws.features, self._mapping, out=ws.coef)
         total = self.objective.absolute_sum(ws.coef)
         if self._penalty_scale:
-            np.einsum("pij,pj->pi", A, beta, out=ws.Ab)
+            _einsum("pij,pj->pi", A, beta, out=ws.Ab)
             e = np.matmul(ws.d, self._penalty, out=ws.e)
-            e -= self._penalty_offset
-            rms = np.einsum("pi,pi->p", e, e, out=ws.rms)
+            e -= ws.e_offset
+            rms = _einsum("pi,pi->p", e, e, out=ws.rms)
             np.sqrt(rms, out=rms)
             np.multiply(self._penalty_scale, rms, out=rms)
             total += rms
@@ -221,12 +226,25 @@ class PolarObjective:
 class _PolarWorkspace:
     """The buffers of one population size: ``polar_parts``' intermediates, the quadric
     features (vec P², P²β, βᵀP²β, 1) and the penalty's d = (vec A, Aβ), whose views the
-    steps write into."""
+    steps write into.
+
+    A ufunc that broadcasts a column (one number a member) over 20 rows costs about
+    3 × one between arrays of one shape, so per-member numbers are spread to the row's
+    width with one ``take`` (``spread3``, ``spread9``: flat indices) first."""
 
     def __init__(self, n: int) -> None:
-        self.length, self.theta, self.cos, self.sin, self.rms = np.empty((5, n))
-        self.k, self.abs_w = np.empty((2, n, 3))
+        self.theta, self.rms = np.empty((2, n))
+        self.trig = np.empty((4, n))  # ‖ω‖, then 1 − cos θ, sin θ, cos θ
+        self.k, self.abs_w, self.length3 = np.empty((3, n, 3))
         self.R, self.term, self.P = np.empty((3, n, 9))
+        self.trig9 = np.empty((3, n, 9))
+        member = np.arange(n)
+        self.spread3 = np.repeat(member, 3).reshape(n, 3)
+        self.spread9 = (np.arange(1, 4)[:, None, None] * n
+                        + np.repeat(member, 9).reshape(n, 9))
+        self.outer = (3 * member[:, None] + np.repeat(np.arange(3), 3),
+                      3 * member[:, None] + np.tile(np.arange(3), 3))  # k_i, k_j of kkᵀ
+        self.eye = np.tile(_EYE9, (n, 1))
         self.features = np.empty((n, 14))
         self.features[:, 13] = 1.0
         self.P2 = self.features[:, :9].reshape(n, 3, 3)
@@ -235,6 +253,7 @@ class _PolarWorkspace:
         self.d = np.empty((n, 12))
         self.A, self.Ab = self.d[:, :9].reshape(n, 3, 3), self.d[:, 9:]
         self.e = np.empty((n, 13))
+        self.e_offset = np.empty((n, 13))
 
 
 _SKEW = np.zeros((3, 9))  # k @ _SKEW = vec [k]×
@@ -257,24 +276,26 @@ def polar_parts(z: Array, ws: _PolarWorkspace | None = None) -> tuple[Array, Arr
     n = len(z)
     ws = _PolarWorkspace(n) if ws is None else ws
     w = z[:, :3]
-    length = np.einsum("pi,pi->p", w, w, out=ws.length)
+    trig = ws.trig
+    length = _einsum("pi,pi->p", w, w, out=trig[0])
     np.sqrt(length, out=length)
     np.maximum(length, _TINY, out=length)  # w = 0 (no rotation): k = 0
-    k = np.divide(w, length[:, None], out=ws.k)
+    k = np.divide(w, trig.take(ws.spread3, out=ws.length3), out=ws.k)
     theta = np.maximum.reduce(np.abs(w, out=ws.abs_w), axis=1, out=ws.theta)
     np.multiply(np.pi, theta, out=theta)
-    cos, sin = np.cos(theta, out=ws.cos), np.sin(theta, out=ws.sin)
-    R = ws.R
-    np.multiply(k[:, :, None], k[:, None, :], out=R.reshape(n, 3, 3))
-    one_minus_cos = np.subtract(1.0, cos, out=ws.length)  # the length is spent
-    R *= one_minus_cos[:, None]
+    np.sin(theta, out=trig[2])
+    cos = np.cos(theta, out=trig[3])
+    np.subtract(1.0, cos, out=trig[1])
+    one_minus_cos, sin, cos = trig.take(ws.spread9, out=ws.trig9)
+    R = np.multiply(k.take(ws.outer[0]), k.take(ws.outer[1]), out=ws.R)
+    R *= one_minus_cos
     term = np.matmul(k, _SKEW, out=ws.term)
-    term *= sin[:, None]
+    term *= sin
     R += term
-    np.multiply(cos[:, None], _EYE9, out=term)
+    np.multiply(cos, ws.eye, out=term)
     R += term
     P = np.matmul(z[:, 3:9], _SYM6, out=ws.P)
-    P += _EYE9
+    P += ws.eye
     P = P.reshape(n, 3, 3)
     return np.matmul(R.reshape(n, 3, 3), P, out=ws.A), P
 

@@ -60,6 +60,12 @@ def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Arra
     return wide
 
 
+def tiled(v: Array, n: int) -> Array:
+    """``v`` repeated as n rows: a ufunc between two arrays of one shape takes numpy's
+    fast path, one that broadcasts a row over 20 × 12 costs about 3 × as much."""
+    return np.tile(v, (n, 1))
+
+
 def clip_(x: Array, lb: Array, ub: Array) -> Array:
     np.maximum(x, lb, out=x)
     np.minimum(x, ub, out=x)

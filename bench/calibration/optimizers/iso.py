@@ -63,6 +63,7 @@ from bench.calibration.optimizers.base import (
     PopulationObjective,
     clip_,
     experts_and_best,
+    tiled,
 )
 
 
@@ -124,7 +125,7 @@ class _Draws:
     # rows not crossed get a = 1/span_m, c = 0, d = −lb_m/span_m, which leaves x_m as it is.
     flat_m: Array  # T×N: index of (row, m) in the flattened population
     flat_mn: Array  # T×2N: those of (row, m), then of (row, n)
-    coef_mn: Array  # T×2N: a, then c
+    coef_mn: Array  # T×2×N: a, then c
     shift: Array  # T×N: d
     lb_m: Array  # T×N
     span_m: Array  # T×N
@@ -165,7 +166,7 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
         horizontal_gain=gain,
         flat_m=rows + m_dim,
         flat_mn=np.concatenate([rows + m_dim, rows + n_dim], axis=1),
-        coef_mn=np.concatenate([coef_m, coef_n], axis=1),
+        coef_mn=np.stack([coef_m, coef_n], axis=1),
         shift=-coef_m * lb[m_dim] - coef_n * lb[n_dim],
         lb_m=lb[m_dim],
         span_m=span[m_dim],
@@ -207,6 +208,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     # dispatch: ``take`` rather than fancy indexing, ufuncs into the buffers below rather
     # than temporaries (issue 20: the loop was as dear as the objective's arithmetic).
     dz, dp, cand, partner, practice, step = np.empty((6, n, len(lb)))
+    lo, hi = tiled(lb, n), tiled(ub, n)  # bounds of the shape of x: no broadcasting
     s_sq, dist_sq = np.empty((2, n))
     improved = np.empty(n, bool)
     for k in range(iterations):
@@ -238,7 +240,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         np.multiply(x, draws.practice_scale[k], out=practice)
         practice += draws.practice_shift[k]
         np.copyto(practice, cand, where=draws.explore[k])
-        clip_(practice, lb, ub)
+        clip_(practice, lo, hi)
         fc = objective(practice)
         np.less(fc, fx, out=improved)
         np.copyto(x, practice, where=improved[:, None])  # greedy: keep the better of the two
@@ -256,9 +258,9 @@ def _vertical_crossover(cand: Array, draws: _Draws, k: int) -> None:
     """Eq. 17 in place: on the chosen rows dimension m takes a blend with dimension n,
     computed on dimensions normalised to [0, 1] (coefficients prepared in ``_draw``)."""
     n = len(cand)
-    terms = cand.take(draws.flat_mn[k])  # x_m of each row, then x_n
+    terms = cand.take(draws.flat_mn[k]).reshape(2, n)  # x_m of each row, then x_n
     terms *= draws.coef_mn[k]
-    blended = np.add(terms[:n], terms[n:], out=terms[:n])
+    blended = np.add(terms[0], terms[1])
     blended += draws.shift[k]
     np.minimum(np.maximum(blended, 0.0, out=blended), 1.0, out=blended)
     blended *= draws.span_m[k]
