@@ -207,15 +207,20 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     # The loop is a few dozen operations on 20 × 12 arrays, each about a microsecond of
     # dispatch: ``take`` rather than fancy indexing, ufuncs into the buffers below rather
     # than temporaries (issue 20: the loop was as dear as the objective's arithmetic).
-    dz, dp, cand, partner, practice, step = np.empty((6, n, len(lb)))
-    lo, hi = tiled(lb, n), tiled(ub, n)  # bounds of the shape of x: no broadcasting
+    # Arrays of the population's shape throughout: a ufunc that broadcasts a row or a
+    # column over it costs about 3 × one between equal shapes.
+    dz, dp, cand, partner, practice, step, prey, spread = np.empty((8, n, len(lb)))
+    lo, hi = tiled(lb, n), tiled(ub, n)
+    best_rows = np.empty(n, int)
+    by_member = np.repeat(rows, len(lb)).reshape(n, len(lb))
     s_sq, dist_sq = np.empty((2, n))
     improved = np.empty(n, bool)
     for k in range(iterations):
         # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
         # random strictly better members, E_prey the best.
         experts, best = experts_and_best(fx, draws.expert_u[k])
-        prey = x[best]
+        best_rows.fill(best)
+        x.take(best_rows, axis=0, out=prey)  # E_prey in every row
         x.take(successor, axis=0, out=dz)
         dz -= x
         dz *= dz
@@ -228,7 +233,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         np.minimum(intensity, cap, out=intensity)
         np.maximum(intensity, -cap, out=intensity)
         x.take(experts, axis=0, out=cand)
-        cand += np.multiply(intensity[:, None], prey, out=step)
+        cand += np.multiply(intensity.take(by_member, out=spread), prey, out=step)
         # (c) skill crossover: horizontal with a random other member (eq. 16) ...
         x.take(draws.partner[k], axis=0, out=partner)
         cand -= partner

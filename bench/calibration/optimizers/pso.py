@@ -19,7 +19,10 @@ from bench.calibration.optimizers.base import (
     OptimizerResult,
     PopulationObjective,
     clip_,
+    tiled,
 )
+
+DRAW_BLOCK = 64  # iterations whose uniforms are drawn at once
 
 
 @dataclass(frozen=True)
@@ -46,21 +49,33 @@ def pso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     pbest, pbest_f = x.copy(), fx.copy()
     g = int(np.argmin(pbest_f))
     history = np.empty(iterations)
+    # Arrays of the swarm's shape throughout (a ufunc broadcasting a row over it costs
+    # about 3 × one between equal shapes), and the uniforms drawn a block of iterations
+    # at a time: the generator's stream is the same as one (2, N, D) draw an iteration.
+    lo, hi, v_hi = tiled(lb, population), tiled(ub, population), tiled(vmax, population)
+    v_lo = -v_hi
+    cognitive, social, toward = np.empty((3, population, dim))
+    g_rows = np.empty(population, int)
+    improved = np.empty(population, bool)
+    draws = np.empty((0, 2, population, dim))
     for t in range(iterations):
+        if t % DRAW_BLOCK == 0:
+            draws = rng.random((min(DRAW_BLOCK, iterations - t), 2, population, dim))
         w = options.w_start + (options.w_end - options.w_start) * t / max(iterations - 1, 1)
-        r = rng.random((2, population, dim))
+        r = draws[t % DRAW_BLOCK]
         v *= w
-        cognitive = options.c1 * r[0]
-        cognitive *= pbest - x
-        social = options.c2 * r[1]
-        social *= pbest[g] - x
+        np.multiply(options.c1, r[0], out=cognitive)
+        cognitive *= np.subtract(pbest, x, out=toward)
+        np.multiply(options.c2, r[1], out=social)
+        g_rows.fill(g)
+        social *= np.subtract(pbest.take(g_rows, axis=0, out=toward), x, out=toward)
         cognitive += social
         v += cognitive
-        clip_(v, -vmax, vmax)
+        clip_(v, v_lo, v_hi)
         x += v
-        clip_(x, lb, ub)
+        clip_(x, lo, hi)
         fx = objective(x)
-        improved = fx < pbest_f
+        np.less(fx, pbest_f, out=improved)
         np.copyto(pbest, x, where=improved[:, None])
         np.copyto(pbest_f, fx, where=improved)
         g = int(pbest_f.argmin())

@@ -39,6 +39,7 @@ from bench.calibration.optimizers.base import (
     clip_,
     expert_indices,
     practice_step,
+    tiled,
 )
 
 INTENSITY = ("linked", "member", "dimension")
@@ -46,17 +47,22 @@ INTENSITY = ("linked", "member", "dimension")
 
 def learn_from_experts(x: Array, fx: Array, rng: np.random.Generator,
                        intensity: str = "linked") -> Array:
-    """SO phase 1 candidates for the whole population (``intensity``: how I is drawn)."""
-    n, dim = x.shape
-    experts = x.take(expert_indices(fx, rng.random(n)), axis=0)
-    scalar_r = rng.random(n) < 0.5
-    member_r = rng.random((n, 1))
-    r = rng.random((n, dim))
-    np.copyto(r, member_r, where=scalar_r[:, None])
-    per_dim = rng.integers(1, 3, size=(n, dim))
-    per_member = rng.integers(1, 3, size=(n, 1))
+    """SO phase 1 candidates for the whole population (``intensity``: how I is drawn).
+
+    The uniforms (expert pick, scalar-r coin, the member's r, r per dimension) come from
+    one draw and the factors I from another: the generator's stream is the same as
+    drawing each apart, at a third of the calls."""
     if intensity not in INTENSITY:
         raise ValueError(f"intensity must be one of {INTENSITY}")
+    n, dim = x.shape
+    u = rng.random(n * (dim + 3))
+    experts = x.take(expert_indices(fx, u[:n]), axis=0)
+    scalar_r = u[n:2 * n] < 0.5
+    r = u[3 * n:].reshape(n, dim)
+    np.copyto(r, u[2 * n:3 * n, None], where=scalar_r[:, None])
+    factors = rng.integers(1, 3, size=n * (dim + 1))
+    per_dim = factors[:n * dim].reshape(n, dim)
+    per_member = factors[n * dim:].reshape(n, 1)
     one = scalar_r[:, None] if intensity == "linked" else intensity == "member"
     if one is True:
         factor = np.broadcast_to(per_member, per_dim.shape)
@@ -87,12 +93,14 @@ def so(objective: PopulationObjective, lb: Array, ub: Array, *, population: int 
     x = lb + rng.random((population, dim)) * (ub - lb)
     fx = objective(x)
     history = np.empty(iterations)
+    lo, hi = tiled(lb, population), tiled(ub, population)  # no broadcasting (base.tiled)
     for t in range(1, iterations + 1):
-        cand = clip_(learn_from_experts(x, fx, rng, intensity), lb, ub)
+        cand = clip_(learn_from_experts(x, fx, rng, intensity), lo, hi)
         accept(x, fx, cand, objective(cand))
-        r = rng.random((population, dim))
-        branch = rng.random(population) < 0.5
-        cand = clip_(practice_step(x, t, lb, ub, r, branch), lb, ub)
+        u = rng.random(population * (dim + 1))  # r, then the branch coin: one draw
+        r = u[:population * dim].reshape(population, dim)
+        branch = u[population * dim:] < 0.5
+        cand = clip_(practice_step(x, t, lo, hi, r, branch), lo, hi)
         accept(x, fx, cand, objective(cand))
         history[t - 1] = fx.min()
         if callback is not None and (t % every == 0 or t == iterations):
