@@ -11,6 +11,7 @@ from bench.calibration.optimizers.base import expert_indices, practice_step
 from bench.calibration.optimizers.iso import tent_opposition_init, tent_orbit
 from bench.calibration.optimizers.so import learn_from_experts
 from bench.calibration.params import pack, paper_bounds
+from bench.calibration.search import ISO_OPTIONS, full_space
 from sim_drivers.datasets import full_attitude
 from sim_drivers.physics import SensorErrors
 
@@ -85,6 +86,57 @@ def test_same_seed_is_bit_identical(name):
     np.testing.assert_array_equal(a.x, b.x)
     np.testing.assert_array_equal(a.history, b.history)
     assert a.fun == b.fun and a.evaluations == b.evaluations
+
+
+# Seed 7, 20 × 30 on 200 full-attitude samples (seed 1): the objective and θ = (vec K, b)
+# each search ended at, as computed before the loops were rewritten for speed (issue 20,
+# item 6), which left them bit-identical on this machine.  Another CPU's BLAS kernels
+# and SIMD sin/cos round the last bits differently; 30 iterations from the start meet no
+# greedy comparison within rounding of a tie, so those bits stay bits: rtol 1e-9.
+PINNED = {
+    ("pso", "data"): (254926.62769840154, [
+        0.7928953320459041, 0.09446363406154733, 0.06934556576097967, -0.03244465385372355,
+        1.147219045171293, -0.008577113417114413, 0.0557252291254193, -0.08075563776734032,
+        0.9838970649152216, 4.249495979248433, -17.743574522449126, 9.1749222130742,
+    ]),
+    ("pso", "paper"): (96360.34216323955, [
+        0.9629714821564604, 0.011793142270021192, 0.024832250314025944, -0.0337525474568003,
+        1.0526025449416583, 0.11047968457283597, 0.02004606238642026, -0.19127248341795366,
+        0.9385978454819914, 15.063167327464647, -20.411631497206805, 4.336685826552146,
+    ]),
+    ("so", "data"): (2004.897909924767, [
+        0.9700691643485586, -0.014206209928491184, 0.006327728661299237, -0.01045083411241519,
+        1.0335982884676864, -0.016126038566796494, 0.008770560486805667, -0.01380000927729775,
+        0.9786896238025709, 13.99141297248565, -21.006810661590904, 6.1990023465171085,
+    ]),
+    ("so", "paper"): (312145.8158600269, [
+        0.9710468473674463, 0.13780321435041804, -0.013992780582114228, 0.1595088445193004,
+        0.7993682300243701, 0.09353798459504438, -0.085367233127302, 0.08148971087815295,
+        0.8799269244851947, 5.50094013931032, -9.48467747768593, 5.0235211325217195,
+    ]),
+    ("iso", "data"): (15644.399285974738, [
+        0.9710533367603208, 0.007111020534997202, 0.00741327865355688, -0.019878454535990703,
+        1.0314854055509068, -0.011073136160394095, 0.010762784910715762, -0.026080716320401286,
+        0.9757076638059894, 13.863350985667841, -20.552021994360274, 6.417971254330124,
+    ]),
+    ("iso", "paper"): (635411.2169296495, [
+        0.7694646833602786, -0.6087808701559624, -0.23836603074808238, -0.20405045591167958,
+        0.8138361963939486, -0.7080214830617537, 0.23587845385316686, 0.619734283316397,
+        0.4259052595162758, 17.459723915048023, -21.950171334179913, 3.3006650504218484,
+    ]),
+}
+
+
+@pytest.mark.parametrize(("name", "search"), sorted(PINNED))
+def test_a_seeded_search_gives_the_pinned_result(name, search):
+    d = full_attitude(200, seed=1)
+    space = full_space(d.samples.g, d.samples.m, d.field_uT, d.dip_deg, name, search)
+    options = {"options": ISO_OPTIONS[search]} if name == "iso" else {}
+    res = run(name, space.objective, space.lb, space.ub, population=20, iterations=30,
+              seed=7, **options)
+    fun, theta = PINNED[(name, search)]
+    assert res.fun == pytest.approx(fun, rel=1e-9)
+    np.testing.assert_allclose(space.to_model(res.x), theta, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", ["pso", "so", "iso"])
