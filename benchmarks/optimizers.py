@@ -230,7 +230,8 @@ def paper_size_speed(population: int, iterations: int, repeats: int = 7
                      ) -> tuple[list[tuple[str, float, str, float]], list[tuple[str, float]]]:
     """Each optimiser at the paper's size (``population`` × ``iterations``, 1200
     full-attitude samples) in its ``--search data`` coordinates and in the paper's: the
-    search's own wall time (best of ``repeats``), one population evaluation, and the
+    search's own wall time (best of ``repeats``), the same search on an objective that
+    costs nothing (the optimiser's own loop), one population evaluation, and the
     arithmetic it cannot avoid, measured in the same run: the P × 10 by 10 × 1200 product,
     abs and sum, and the P × 12 by 12 × 12 penalty product."""
     data = full_attitude(1200, seed=0)
@@ -246,13 +247,16 @@ def paper_size_speed(population: int, iterations: int, repeats: int = 7
             run_s = _best(lambda space=space, options=options, method=method: OPTIMIZERS[
                 method](space.objective, space.lb, space.ub, population=population,
                         iterations=iterations, seed=0, **options), repeats)
+            loop_s = _best(lambda space=space, options=options, method=method: OPTIMIZERS[
+                method](_constant, space.lb, space.ub, population=population,
+                        iterations=iterations, seed=0, **options), repeats)
             pop = space.lb + np.random.default_rng(0).random((population, 12)) * (
                 space.ub - space.lb)
             eval_s = _best(lambda space=space, pop=pop: [space.objective(pop)
                                                          for _ in range(100)], repeats) / 100
             print(f"  {method:4} --search {search:5} ({space.kind:8}): {1e3 * run_s:6.1f} ms, "
                   f"evaluation {1e6 * eval_s:6.1f} µs = {eval_s / arithmetic:.2f} × the "
-                  "arithmetic")
+                  f"arithmetic; its own loop {1e3 * loop_s:5.1f} ms")
             key = f"{method}_{search}_{population}x{iterations}_1200"
             if method == "iso" and search == "data":
                 checks += [(f"{key}_ms", 1e3 * run_s, "<=", 40.0),
@@ -261,7 +265,13 @@ def paper_size_speed(population: int, iterations: int, repeats: int = 7
             else:
                 info += [(f"{key} ms", 1e3 * run_s),
                          (f"{method} {search} evaluation / arithmetic", eval_s / arithmetic)]
+            info.append((f"{key} loop alone ms", 1e3 * loop_s))
     return checks, info
+
+
+def _constant(population: np.ndarray) -> np.ndarray:
+    """An objective that costs nothing: a search on it times the optimiser's own loop."""
+    return np.zeros(len(population))
 
 
 def _best(fn, repeats: int) -> float:

@@ -251,7 +251,7 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         np.copyto(x, practice, where=improved[:, None])  # greedy: keep the better of the two
         np.minimum(fx, fc, out=fx)
         evaluations += n
-        history[k] = np.minimum.reduce(fx)
+        history[k] = fx[fx.argmin()]  # = fx.min() (NaN first too), at a fifth of the cost
         if callback is not None and ((k + 1) % every == 0 or k + 1 == iterations):
             callback(k + 1, iterations)
     best = int(np.argmin(fx))
