@@ -281,7 +281,9 @@ def polar_parts(z: Array, ws: _PolarWorkspace | None = None) -> tuple[Array, Arr
     np.sqrt(length, out=length)
     np.maximum(length, _TINY, out=length)  # w = 0 (no rotation): k = 0
     k = np.divide(w, trig.take(ws.spread3, out=ws.length3), out=ws.k)
-    theta = np.maximum.reduce(np.abs(w, out=ws.abs_w), axis=1, out=ws.theta)
+    abs_w = np.abs(w, out=ws.abs_w)  # ‖ω‖∞ as two maxima: a reduce over 3 costs more
+    theta = np.maximum(np.maximum(abs_w[:, 0], abs_w[:, 1], out=ws.theta), abs_w[:, 2],
+                       out=ws.theta)
     np.multiply(np.pi, theta, out=theta)
     np.sin(theta, out=trig[2])
     cos = np.cos(theta, out=trig[3])
