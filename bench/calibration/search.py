@@ -59,7 +59,7 @@ from numpy.typing import NDArray
 from scipy import linalg
 
 from bench.calibration.bounds import HIT_FRACTION, K_MARGIN, ShiftedObjective, search_box
-from bench.calibration.chunks import spans
+from bench.calibration.chunks import CHUNK, spans
 from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid
 from bench.calibration.objective import _QUADRIC_INDEX, PaperObjective
 from bench.calibration.optimizers import ISOOptions
@@ -375,18 +375,50 @@ class EllipseObjective:
                                                      np.ones_like(x)]))
         self.weights = np.ones(len(x)) if weights is None else np.asarray(weights, float)
         self.radius = float(radius)
+        self._workspaces: dict[int, _EllipseWorkspace] = {}
         self.evaluations = 0
 
     def __call__(self, population: Array) -> Array:
         pop = np.atleast_2d(np.asarray(population, float))
-        self.evaluations += len(pop)
-        a11, a12, a22, b1, b2 = pop.T
-        # M = A² (A symmetric): ‖A(p − β)‖² = pᵀMp − 2(Mβ)·p + βᵀMβ
-        m11, m12, m22 = a11 * a11 + a12 * a12, a12 * (a11 + a22), a22 * a22 + a12 * a12
-        mb1, mb2 = m11 * b1 + m12 * b2, m12 * b1 + m22 * b2
-        coef = np.stack([m11, m22, m12, -2 * mb1, -2 * mb2,
-                         b1 * mb1 + b2 * mb2 - self.radius**2], axis=1)
-        return np.abs(coef @ self._phi_t) @ self.weights
+        n = len(pop)
+        self.evaluations += n
+        ws = self._workspaces.get(n)
+        if ws is None:
+            ws = self._workspaces[n] = _EllipseWorkspace(n, self._phi_t.shape[1])
+        # M = A² (A symmetric): ‖A(p − β)‖² = pᵀMp − 2(Mβ)·p + βᵀMβ, the six coefficients
+        # as rows (m11, m22, m12, −2·mb1, −2·mb2, βᵀMβ − H²) of ``coef_t``, two at a time
+        # on contiguous rows (the population's columns copied once): the same products
+        # and sums as one at a time, at half the calls.
+        a = ws.columns  # a11, a12, a22, β1, β2
+        np.copyto(a, pop.T)
+        coef = ws.coef_t
+        sq = np.multiply(a[:3], a[:3], out=ws.squares)
+        np.add(sq[::2], sq[1], out=coef[:2])  # a11² + a12², a22² + a12²
+        np.multiply(a[1], np.add(a[0], a[2], out=coef[2]), out=coef[2])
+        mb = np.multiply(coef[0:3:2], a[3], out=ws.mb)  # (m11, m12)·β1
+        mb += np.multiply(coef[2:0:-1], a[4], out=ws.pair)  # + (m12, m22)·β2
+        np.multiply(mb, -2.0, out=coef[3:5])
+        bmb = np.multiply(a[3:], mb, out=ws.pair)
+        np.add(bmb[0], bmb[1], out=coef[5])
+        coef[5] -= self.radius**2
+        np.copyto(ws.coef, coef.T)
+        block = ws.block if ws.block is not None else np.empty((n, self._phi_t.shape[1]))
+        np.matmul(ws.coef, self._phi_t, out=block)
+        np.abs(block, out=block)
+        return block @ self.weights
+
+
+class _EllipseWorkspace:
+    """``EllipseObjective``'s buffers for one population size; the (P × N) block only
+    up to ``CHUNK`` samples (beyond, one is made a call, as before)."""
+
+    def __init__(self, n: int, samples: int) -> None:
+        self.columns = np.empty((5, n))
+        self.squares = np.empty((3, n))
+        self.mb, self.pair = np.empty((2, 2, n))
+        self.coef_t = np.empty((6, n))
+        self.coef = np.empty((n, 6))
+        self.block = np.empty((n, samples)) if samples <= CHUNK else None
 
 
 def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
