@@ -9,7 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
-PopulationObjective = Callable[[Array], Array]  # (P×D) → (P,)
+PopulationObjective = Callable[[Array], Array]  # (P×D) → (P,); the population may be a
+# buffer the optimiser reuses next iteration: an objective reads it and keeps no reference
 # (iterations done, iterations): called every ``every`` iterations and after the last, for
 # a progress display; it never sees or changes the search, so results are bit-identical
 IterationCallback = Callable[[int, int], None]

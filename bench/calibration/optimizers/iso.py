@@ -176,15 +176,17 @@ def _draw(rng: np.random.Generator, iterations: int, n: int, lb: Array, ub: Arra
 
 def _practice(r: Array, t: Array, lb: Array, ub: Array, local: Array) -> dict[str, Array]:
     """Eq. 9 as x·scale + shift: ``x + (1 − 2r)/t·x`` (local) or ``x + (lb + r(ub − lb))/t``,
-    computed in place on the T×N×D draws."""
-    scale = 1.0 - 2.0 * r
-    scale /= t
-    scale += 1.0
-    np.copyto(scale, 1.0, where=~local)
+    computed in place on the T×N×D draws (``r`` becomes the scale: a fresh T×N×D array
+    costs more in first-touch page faults than its arithmetic)."""
     shift = r * (ub - lb)
     shift += lb
     shift /= t
     np.copyto(shift, 0.0, where=local)
+    scale = np.multiply(r, 2.0, out=r)
+    np.subtract(1.0, scale, out=scale)
+    scale /= t
+    scale += 1.0
+    np.copyto(scale, 1.0, where=~local)
     return {"practice_scale": scale, "practice_shift": shift}
 
 
@@ -209,9 +211,14 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
     # than temporaries (issue 20: the loop was as dear as the objective's arithmetic).
     # Arrays of the population's shape throughout: a ufunc that broadcasts a row or a
     # column over it costs about 3 × one between equal shapes.
-    dz, dp, cand, partner, practice, step, prey, spread = np.empty((8, n, len(lb)))
+    cand, partner, practice, step, spread = np.empty((5, n, len(lb)))
     lo, hi = tiled(lb, n), tiled(ub, n)
-    best_rows = np.empty(n, int)
+    # X_{i+1} and E_prey for every member, gathered in one take, then their differences
+    # from X_i, squared: dz (for S_i) and dp (for D_i²) in one call each.
+    pair_rows = np.concatenate([successor, successor])
+    pair = np.empty((2, n, len(lb)))
+    prey, diff = pair[1], np.empty((2, n, len(lb)))
+    dz, dp = diff
     by_member = np.repeat(rows, len(lb)).reshape(n, len(lb))
     s_sq, dist_sq = np.empty((2, n))
     improved = np.empty(n, bool)
@@ -219,13 +226,10 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         # (b) adaptive skill intensity and the exploration move (eqs. 13–15): experts are
         # random strictly better members, E_prey the best.
         experts, best = experts_and_best(fx, draws.expert_u[k])
-        best_rows.fill(best)
-        x.take(best_rows, axis=0, out=prey)  # E_prey in every row
-        x.take(successor, axis=0, out=dz)
-        dz -= x
-        dz *= dz
-        np.subtract(prey, x, out=dp)
-        dp *= dp
+        pair_rows[n:] = best
+        x.take(pair_rows, axis=0, out=pair.reshape(2 * n, -1))
+        np.subtract(pair, x, out=diff)
+        diff *= diff
         np.maximum(np.matmul(dp, norm_sq, out=dist_sq), options.distance_floor, out=dist_sq)
         intensity = np.multiply(draws.signed_r[k], np.matmul(dz, norm_sq, out=s_sq),
                                 out=s_sq)
