@@ -367,14 +367,18 @@ def misfit_halfwidths(white: Array, radius: float, pairs: tuple[tuple[int, int],
 class EllipseObjective:
     """Eq. 4 in the plane: ``f = Σ_k w_k |‖A(p_k − β)‖² − H²|`` for A symmetric, a whole
     population (P×5: a11, a12, a22, β1, β2) at once, as one product with the N×6
-    monomials of p (the planar analogue of ``PaperObjective``'s magnitude term)."""
+    monomials of p (the planar analogue of ``PaperObjective``'s magnitude term).
+    ``shift``: the population is taken as z + shift (as ``ShiftedObjective`` would, within
+    the one copy of its columns)."""
 
-    def __init__(self, p: Array, radius: float, weights: Array | None = None) -> None:
+    def __init__(self, p: Array, radius: float, weights: Array | None = None,
+                 shift: Array | None = None) -> None:
         x, y = np.asarray(p, float).T
         self._phi_t = np.ascontiguousarray(np.stack([x * x, y * y, 2 * x * y, x, y,
                                                      np.ones_like(x)]))
         self.weights = np.ones(len(x)) if weights is None else np.asarray(weights, float)
         self.radius = float(radius)
+        self.shift = None if shift is None else np.asarray(shift, float)[:, None]
         self._workspaces: dict[int, _EllipseWorkspace] = {}
         self.evaluations = 0
 
@@ -390,7 +394,10 @@ class EllipseObjective:
         # on contiguous rows (the population's columns copied once): the same products
         # and sums as one at a time, at half the calls.
         a = ws.columns  # a11, a12, a22, β1, β2
-        np.copyto(a, pop.T)
+        if self.shift is None:
+            np.copyto(a, pop.T)
+        else:
+            np.add(pop.T, self.shift, out=a)
         coef = ws.coef_t
         sq = np.multiply(a[:3], a[:3], out=ws.squares)
         np.add(sq[::2], sq[1], out=coef[:2])  # a11² + a12², a22² + a12²
@@ -401,9 +408,8 @@ class EllipseObjective:
         bmb = np.multiply(a[3:], mb, out=ws.pair)
         np.add(bmb[0], bmb[1], out=coef[5])
         coef[5] -= self.radius**2
-        np.copyto(ws.coef, coef.T)
         block = ws.block if ws.block is not None else np.empty((n, self._phi_t.shape[1]))
-        np.matmul(ws.coef, self._phi_t, out=block)
+        np.matmul(coef.T, self._phi_t, out=block)  # BLAS reads the transpose as it is
         np.abs(block, out=block)
         return block @ self.weights
 
@@ -417,7 +423,6 @@ class _EllipseWorkspace:
         self.squares = np.empty((3, n))
         self.mb, self.pair = np.empty((2, 2, n))
         self.coef_t = np.empty((6, n))
-        self.coef = np.empty((n, 6))
         self.block = np.empty((n, samples)) if samples <= CHUNK else None
 
 
@@ -442,9 +447,11 @@ def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
     q0 = _conic_start(p, radius)
     S0 = symmetric(q0[:3], _SYM2, 2)
     white = (p - q0[3:]) @ S0.T
-    objective = EllipseObjective(white, radius)
     S0_inv = np.linalg.inv(S0)
     centred = method in CENTRE_BIASED
+    # centred: z is A − I (S and β near 0), the objective's A is z + (1, 0, 1, 0, 0)
+    objective = EllipseObjective(white, radius,
+                                 shift=np.array([1.0, 0.0, 1.0, 0.0, 0.0]) if centred else None)
 
     def to_model(z: Array) -> Array:
         z = np.asarray(z, float)
@@ -456,8 +463,7 @@ def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
 
     if centred:
         half = misfit_halfwidths(white, radius, _SYM2)
-        shifted = ShiftedObjective(objective, np.array([1.0, 0.0, 1.0, 0.0, 0.0]))
-        return SearchSpace(shifted, -half, half, to_model,
+        return SearchSpace(objective, -half, half, to_model,
                            ("S11", "S12", "S22", "βu", "βv"), "polar")
     half = np.array([K_MARGIN] * 3 + [radius] * 2)
     return SearchSpace(objective, -half, half, to_model, ("A11", "A12", "A22", "βu", "βv"),

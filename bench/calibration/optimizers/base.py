@@ -46,7 +46,7 @@ def experts_and_best(fitness: Array, uniform: Array) -> tuple[Array, int]:
     """
     order = fitness.argsort(kind="stable")
     better_count = fitness.take(order).searchsorted(fitness, side="left")
-    np.maximum(better_count, 1, out=better_count)
+    # No one better (count 0): u·0 = 0 picks order[0], the best, as u·1 would (u < 1).
     return order.take((uniform * better_count).astype(int)), int(order[0])
 
 
