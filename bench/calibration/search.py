@@ -59,13 +59,17 @@ from numpy.typing import NDArray
 from scipy import linalg
 
 from bench.calibration.bounds import HIT_FRACTION, K_MARGIN, ShiftedObjective, search_box
-from bench.calibration.chunks import spans
+from bench.calibration.chunks import CHUNK, spans
 from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid
 from bench.calibration.objective import _QUADRIC_INDEX, PaperObjective
 from bench.calibration.optimizers import ISOOptions
 from bench.calibration.params import PARAM_NAMES, paper_bounds
 
 Array = NDArray[np.float64]
+try:  # np.einsum's C core without its Python-level dispatch (1-2 µs a call, 5 a call here)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - numpy < 2 or a layout that moved it
+    _einsum = np.einsum
 SEARCHES = ("data", "paper")
 MISFIT_MARGIN = 10.0
 STRETCH_CAP, STRETCH_FLOOR = 1.0, 1e-3  # limits of the polar box's S half-width
@@ -186,7 +190,7 @@ class PolarObjective:
         self._penalty_offset = np.zeros(penalty.shape[1])
         self._penalty_offset[-1] = o.dot_ref
         self._penalty_scale = o._penalty_scale if o.penalty_weight else 0.0
-        self._feature_buffers: dict[int, tuple[Array, Array]] = {}
+        self._workspaces: dict[int, _PolarWorkspace] = {}
         self.evaluations = 0
 
     def __call__(self, population: Array) -> Array:
@@ -195,31 +199,61 @@ class PolarObjective:
             z = z[None, :]
         n = len(z)
         self.evaluations += n
-        A, P = polar_parts(z)
+        ws = self._workspaces.get(n)
+        if ws is None:
+            ws = self._workspaces[n] = _PolarWorkspace(n)
+            ws.e_offset[:] = self._penalty_offset
+        A, P = polar_parts(z, ws)
         beta = z[:, 9:]
-        P2 = np.matmul(P, P)
-        feat, d = self._buffers(n)
-        feat[:, :9] = P2.reshape(n, 9)
-        P2b = feat[:, 9:12]
-        np.einsum("pij,pj->pi", P2, beta, out=P2b)
-        feat[:, 12] = np.einsum("pi,pi->p", beta, P2b)
-        total = self.objective.absolute_sum(feat @ self._mapping)
+        # Every step writes into ``ws``: at 20 members an evaluation is a few dozen calls
+        # on tiny arrays, whose temporaries cost as much as their arithmetic (issue 20).
+        np.matmul(P, P, out=ws.P2)
+        _einsum("pij,pj->pi", ws.P2, beta, out=ws.P2b)
+        _einsum("pi,pi->p", beta, ws.P2b, out=ws.bP2b)
+        np.matmul(ws.features, self._mapping, out=ws.coef)
+        total = self.objective.absolute_sum(ws.coef)
         if self._penalty_scale:
-            d[:, :9] = A.reshape(n, 9)
-            np.einsum("pij,pj->pi", A, beta, out=d[:, 9:])
-            e = d @ self._penalty
-            e -= self._penalty_offset
-            total += self._penalty_scale * np.sqrt(np.einsum("pi,pi->p", e, e))
+            _einsum("pij,pj->pi", A, beta, out=ws.Ab)
+            e = np.matmul(ws.d, self._penalty, out=ws.e)
+            e -= ws.e_offset
+            rms = _einsum("pi,pi->p", e, e, out=ws.rms)
+            np.sqrt(rms, out=rms)
+            np.multiply(self._penalty_scale, rms, out=rms)
+            total += rms
         return total
 
-    def _buffers(self, rows: int) -> tuple[Array, Array]:
-        """The features (their last column 1) and the penalty's d, kept between calls."""
-        buffers = self._feature_buffers.get(rows)
-        if buffers is None:
-            buffers = self._feature_buffers[rows] = (np.empty((rows, 14)),
-                                                     np.empty((rows, 12)))
-            buffers[0][:, 13] = 1.0
-        return buffers
+
+class _PolarWorkspace:
+    """The buffers of one population size: ``polar_parts``' intermediates, the quadric
+    features (vec P², P²β, βᵀP²β, 1) and the penalty's d = (vec A, Aβ), whose views the
+    steps write into.
+
+    A ufunc that broadcasts a column (one number a member) over 20 rows costs about
+    3 × one between arrays of one shape, so per-member numbers are spread to the row's
+    width with one ``take`` (``spread3``, ``spread9``: flat indices) first."""
+
+    def __init__(self, n: int) -> None:
+        self.theta, self.rms = np.empty((2, n))
+        self.trig = np.empty((4, n))  # ‖ω‖, then 1 − cos θ, sin θ, cos θ
+        self.k, self.abs_w, self.length3 = np.empty((3, n, 3))
+        self.R, self.term, self.P = np.empty((3, n, 9))
+        self.trig9 = np.empty((3, n, 9))
+        member = np.arange(n)
+        self.spread3 = np.repeat(member, 3).reshape(n, 3)
+        self.spread9 = (np.arange(1, 4)[:, None, None] * n
+                        + np.repeat(member, 9).reshape(n, 9))
+        self.outer = (3 * member[:, None] + np.repeat(np.arange(3), 3),
+                      3 * member[:, None] + np.tile(np.arange(3), 3))  # k_i, k_j of kkᵀ
+        self.eye = np.tile(_EYE9, (n, 1))
+        self.features = np.empty((n, 14))
+        self.features[:, 13] = 1.0
+        self.P2 = self.features[:, :9].reshape(n, 3, 3)
+        self.P2b, self.bP2b = self.features[:, 9:12], self.features[:, 12]
+        self.coef = np.empty((n, 10))
+        self.d = np.empty((n, 12))
+        self.A, self.Ab = self.d[:, :9].reshape(n, 3, 3), self.d[:, 9:]
+        self.e = np.empty((n, 13))
+        self.e_offset = np.empty((n, 13))
 
 
 _SKEW = np.zeros((3, 9))  # k @ _SKEW = vec [k]×
@@ -233,25 +267,39 @@ _EYE9 = np.eye(3).reshape(9)
 _TINY = np.finfo(float).tiny
 
 
-def polar_parts(z: Array) -> tuple[Array, Array]:
+def polar_parts(z: Array, ws: _PolarWorkspace | None = None) -> tuple[Array, Array]:
     """(A, P) for polar coordinates z (P×12): P = I + S and A = R(ω)P, with ω the cube
     [−1, 1]³ stretched radially onto the ball of radius π (|ω| = π‖z‖∞ about z/‖z‖₂) and
-    R by Rodrigues' formula, cos θ·I + sin θ·[k]× + (1 − cos θ)·kkᵀ."""
+    R by Rodrigues' formula, cos θ·I + sin θ·[k]× + (1 − cos θ)·kkᵀ.
+
+    Written into ``ws`` (views of its buffers are returned) or into a new workspace."""
     n = len(z)
+    ws = _PolarWorkspace(n) if ws is None else ws
     w = z[:, :3]
-    length = np.sqrt(np.einsum("pi,pi->p", w, w))
+    trig = ws.trig
+    length = _einsum("pi,pi->p", w, w, out=trig[0])
+    np.sqrt(length, out=length)
     np.maximum(length, _TINY, out=length)  # w = 0 (no rotation): k = 0
-    k = w / length[:, None]
-    theta = np.pi * np.maximum.reduce(np.abs(w), axis=1)
-    cos, sin = np.cos(theta), np.sin(theta)
-    R = (k[:, :, None] * k[:, None, :]).reshape(n, 9)
-    R *= (1.0 - cos)[:, None]
-    R += sin[:, None] * (k @ _SKEW)
-    R += cos[:, None] * _EYE9
-    P = z[:, 3:9] @ _SYM6
-    P += _EYE9
+    k = np.divide(w, trig.take(ws.spread3, out=ws.length3), out=ws.k)
+    abs_w = np.abs(w, out=ws.abs_w)  # ‖ω‖∞ as two maxima: a reduce over 3 costs more
+    theta = np.maximum(np.maximum(abs_w[:, 0], abs_w[:, 1], out=ws.theta), abs_w[:, 2],
+                       out=ws.theta)
+    np.multiply(np.pi, theta, out=theta)
+    np.sin(theta, out=trig[2])
+    cos = np.cos(theta, out=trig[3])
+    np.subtract(1.0, cos, out=trig[1])
+    one_minus_cos, sin, cos = trig.take(ws.spread9, out=ws.trig9)
+    R = np.multiply(k.take(ws.outer[0]), k.take(ws.outer[1]), out=ws.R)
+    R *= one_minus_cos
+    term = np.matmul(k, _SKEW, out=ws.term)
+    term *= sin
+    R += term
+    np.multiply(cos, ws.eye, out=term)
+    R += term
+    P = np.matmul(z[:, 3:9], _SYM6, out=ws.P)
+    P += ws.eye
     P = P.reshape(n, 3, 3)
-    return np.matmul(R.reshape(n, 3, 3), P), P
+    return np.matmul(R.reshape(n, 3, 3), P, out=ws.A), P
 
 
 def polar_to_white(z: Array) -> Array:
@@ -319,26 +367,63 @@ def misfit_halfwidths(white: Array, radius: float, pairs: tuple[tuple[int, int],
 class EllipseObjective:
     """Eq. 4 in the plane: ``f = Σ_k w_k |‖A(p_k − β)‖² − H²|`` for A symmetric, a whole
     population (P×5: a11, a12, a22, β1, β2) at once, as one product with the N×6
-    monomials of p (the planar analogue of ``PaperObjective``'s magnitude term)."""
+    monomials of p (the planar analogue of ``PaperObjective``'s magnitude term).
+    ``shift``: the population is taken as z + shift (as ``ShiftedObjective`` would, within
+    the one copy of its columns)."""
 
-    def __init__(self, p: Array, radius: float, weights: Array | None = None) -> None:
+    def __init__(self, p: Array, radius: float, weights: Array | None = None,
+                 shift: Array | None = None) -> None:
         x, y = np.asarray(p, float).T
         self._phi_t = np.ascontiguousarray(np.stack([x * x, y * y, 2 * x * y, x, y,
                                                      np.ones_like(x)]))
         self.weights = np.ones(len(x)) if weights is None else np.asarray(weights, float)
         self.radius = float(radius)
+        self.shift = None if shift is None else np.asarray(shift, float)[:, None]
+        self._workspaces: dict[int, _EllipseWorkspace] = {}
         self.evaluations = 0
 
     def __call__(self, population: Array) -> Array:
         pop = np.atleast_2d(np.asarray(population, float))
-        self.evaluations += len(pop)
-        a11, a12, a22, b1, b2 = pop.T
-        # M = A² (A symmetric): ‖A(p − β)‖² = pᵀMp − 2(Mβ)·p + βᵀMβ
-        m11, m12, m22 = a11 * a11 + a12 * a12, a12 * (a11 + a22), a22 * a22 + a12 * a12
-        mb1, mb2 = m11 * b1 + m12 * b2, m12 * b1 + m22 * b2
-        coef = np.stack([m11, m22, m12, -2 * mb1, -2 * mb2,
-                         b1 * mb1 + b2 * mb2 - self.radius**2], axis=1)
-        return np.abs(coef @ self._phi_t) @ self.weights
+        n = len(pop)
+        self.evaluations += n
+        ws = self._workspaces.get(n)
+        if ws is None:
+            ws = self._workspaces[n] = _EllipseWorkspace(n, self._phi_t.shape[1])
+        # M = A² (A symmetric): ‖A(p − β)‖² = pᵀMp − 2(Mβ)·p + βᵀMβ, the six coefficients
+        # as rows (m11, m22, m12, −2·mb1, −2·mb2, βᵀMβ − H²) of ``coef_t``, two at a time
+        # on contiguous rows (the population's columns copied once): the same products
+        # and sums as one at a time, at half the calls.
+        a = ws.columns  # a11, a12, a22, β1, β2
+        if self.shift is None:
+            np.copyto(a, pop.T)
+        else:
+            np.add(pop.T, self.shift, out=a)
+        coef = ws.coef_t
+        sq = np.multiply(a[:3], a[:3], out=ws.squares)
+        np.add(sq[::2], sq[1], out=coef[:2])  # a11² + a12², a22² + a12²
+        np.multiply(a[1], np.add(a[0], a[2], out=coef[2]), out=coef[2])
+        mb = np.multiply(coef[0:3:2], a[3], out=ws.mb)  # (m11, m12)·β1
+        mb += np.multiply(coef[2:0:-1], a[4], out=ws.pair)  # + (m12, m22)·β2
+        np.multiply(mb, -2.0, out=coef[3:5])
+        bmb = np.multiply(a[3:], mb, out=ws.pair)
+        np.add(bmb[0], bmb[1], out=coef[5])
+        coef[5] -= self.radius**2
+        block = ws.block if ws.block is not None else np.empty((n, self._phi_t.shape[1]))
+        np.matmul(coef.T, self._phi_t, out=block)  # BLAS reads the transpose as it is
+        np.abs(block, out=block)
+        return block @ self.weights
+
+
+class _EllipseWorkspace:
+    """``EllipseObjective``'s buffers for one population size; the (P × N) block only
+    up to ``CHUNK`` samples (beyond, one is made a call, as before)."""
+
+    def __init__(self, n: int, samples: int) -> None:
+        self.columns = np.empty((5, n))
+        self.squares = np.empty((3, n))
+        self.mb, self.pair = np.empty((2, 2, n))
+        self.coef_t = np.empty((6, n))
+        self.block = np.empty((n, samples)) if samples <= CHUNK else None
 
 
 def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
@@ -362,9 +447,11 @@ def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
     q0 = _conic_start(p, radius)
     S0 = symmetric(q0[:3], _SYM2, 2)
     white = (p - q0[3:]) @ S0.T
-    objective = EllipseObjective(white, radius)
     S0_inv = np.linalg.inv(S0)
     centred = method in CENTRE_BIASED
+    # centred: z is A − I (S and β near 0), the objective's A is z + (1, 0, 1, 0, 0)
+    objective = EllipseObjective(white, radius,
+                                 shift=np.array([1.0, 0.0, 1.0, 0.0, 0.0]) if centred else None)
 
     def to_model(z: Array) -> Array:
         z = np.asarray(z, float)
@@ -376,8 +463,7 @@ def planar_space(p: Array, radius: float, plane_origin: Array, method: str,
 
     if centred:
         half = misfit_halfwidths(white, radius, _SYM2)
-        shifted = ShiftedObjective(objective, np.array([1.0, 0.0, 1.0, 0.0, 0.0]))
-        return SearchSpace(shifted, -half, half, to_model,
+        return SearchSpace(objective, -half, half, to_model,
                            ("S11", "S12", "S22", "βu", "βv"), "polar")
     half = np.array([K_MARGIN] * 3 + [radius] * 2)
     return SearchSpace(objective, -half, half, to_model, ("A11", "A12", "A22", "βu", "βv"),

@@ -9,7 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
-PopulationObjective = Callable[[Array], Array]  # (P×D) → (P,)
+PopulationObjective = Callable[[Array], Array]  # (P×D) → (P,); the population may be a
+# buffer the optimiser reuses next iteration: an objective reads it and keeps no reference
 # (iterations done, iterations): called every ``every`` iterations and after the last, for
 # a progress display; it never sees or changes the search, so results are bit-identical
 IterationCallback = Callable[[int, int], None]
@@ -45,7 +46,7 @@ def experts_and_best(fitness: Array, uniform: Array) -> tuple[Array, int]:
     """
     order = fitness.argsort(kind="stable")
     better_count = fitness.take(order).searchsorted(fitness, side="left")
-    np.maximum(better_count, 1, out=better_count)
+    # No one better (count 0): u·0 = 0 picks order[0], the best, as u·1 would (u < 1).
     return order.take((uniform * better_count).astype(int)), int(order[0])
 
 
@@ -58,6 +59,12 @@ def practice_step(x: Array, t: int, lb: Array, ub: Array, r: Array, branch: Arra
     wide = x + (lb + r * (ub - lb)) / t
     np.copyto(wide, local, where=branch[:, None])
     return wide
+
+
+def tiled(v: Array, n: int) -> Array:
+    """``v`` repeated as n rows: a ufunc between two arrays of one shape takes numpy's
+    fast path, one that broadcasts a row over 20 × 12 costs about 3 × as much."""
+    return np.tile(v, (n, 1))
 
 
 def clip_(x: Array, lb: Array, ub: Array) -> Array:
