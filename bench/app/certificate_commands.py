@@ -7,6 +7,9 @@ the number.  ``approve`` re-renders it with the approval block filled and signs 
 (PAdES) with a registered approver's key; ``amend`` issues a new number that replaces it;
 ``withdraw`` records that it is no longer valid.  Each is a record in the store.
 ``certificate verify`` is in ``certificate_verify``.
+
+The renderers and the signer (ReportLab, pyhanko, the DCC schema) load when a certificate is
+rendered or signed, not when the command line is built.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from bench.app.arguments import Subparsers, date, lazy
 from bench.app.key_commands import KEY_ENV, lab_keys, lab_trust, read_passphrase
 from bench.certification.builder import build_certificate, certificate_runs, run_integrity, today
 from bench.certification.model import Approval, Certificate, Integrity
@@ -27,13 +31,84 @@ from bench.errors import UserInputError
 from bench.integrity.chain import Trust
 from bench.integrity.keys import Approver, KeyStore
 from bench.store import CertificateNumberTaken, Store, StoredCertificate
-from reports.certificate_pdf import certificate_pdf
-from reports.coefficients import coefficients_csv, coefficients_json
-from reports.dcc import dcc_xml
-from reports.pdf_signature import sign_pdf
 
 NUMBER_ATTEMPTS = 5  # another process may take the number between reading and recording
 APPROVED = "approved/"  # the store's name prefix of the approved (signed) files
+
+
+def add_parsers(sub: Subparsers) -> None:
+    """``magbench certificate issue | approve | amend | withdraw | verify`` (``verify``'s
+    module, with pypdf, loads when it runs)."""
+    cert = sub.add_parser("certificate", help="calibration certificates")
+    actions = cert.add_subparsers(dest="certificate_command", required=True, metavar="ACTION")
+    issue_p = actions.add_parser("issue", help="issue the certificate of an as-left "
+                                               "verification (PDF with its DCC, coefficients)")
+    issue_p.add_argument("run", metavar="RUN", help="the as-left verification run (id or uid)")
+    issue_p.add_argument("--customer", required=True, metavar="TEXT",
+                         help="the customer's name and address")
+    issue_p.add_argument("--received", required=True, type=date, metavar="YYYY-MM-DD",
+                         help="the date the item was received")
+    issue_p.add_argument("--as-found", metavar="RUN",
+                         help="the as-found verification (default: the sub's latest one "
+                              "before the as-left run that did not apply its calibration)")
+    _out_option(issue_p)
+    _config_option(issue_p)
+    issue_p.set_defaults(func=cmd_issue)
+
+    approve_p = actions.add_parser("approve", help="approve a certificate: sign its PDF with "
+                                                   "a registered approver's key")
+    approve_p.add_argument("number", metavar="NUMBER", help="the certificate number")
+    approve_p.add_argument("--approver", required=True, metavar="NAME",
+                           help="a registered approver (`magbench approvers list`)")
+    approve_p.add_argument("--passphrase-file", type=Path, metavar="FILE",
+                           help="the approver key's passphrase (or "
+                                "MAGBENCH_KEY_PASSPHRASE; default: a prompt)")
+    approve_p.add_argument("--keys", type=Path, metavar="DIR",
+                           help="the keys folder (default: keys/ beside the store)")
+    approve_p.add_argument("--timestamp-url", metavar="URL",
+                           help="an RFC 3161 time-stamping authority: PAdES B-T instead of "
+                                "B-B (docs/integrity.md)")
+    approve_p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                           help="folder for the signed PDF and its DCC (default: the current "
+                                "folder; a draft there of the same name is replaced)")
+    _config_option(approve_p)
+    approve_p.set_defaults(func=cmd_approve)
+
+    amend_p = actions.add_parser("amend", help="issue a new certificate that replaces one")
+    amend_p.add_argument("number", metavar="NUMBER", help="the certificate it replaces")
+    amend_p.add_argument("--reason", required=True, metavar="TEXT", help="why, as printed")
+    amend_p.add_argument("--customer", metavar="TEXT", help="a corrected customer")
+    amend_p.add_argument("--received", type=date, metavar="YYYY-MM-DD",
+                         help="a corrected date of receipt")
+    _out_option(amend_p)
+    _config_option(amend_p)
+    amend_p.set_defaults(func=cmd_amend)
+
+    withdraw_p = actions.add_parser("withdraw", help="record that a certificate is withdrawn")
+    withdraw_p.add_argument("number", metavar="NUMBER")
+    withdraw_p.add_argument("--reason", required=True, metavar="TEXT", help="why, as recorded")
+    _config_option(withdraw_p)
+    withdraw_p.set_defaults(func=cmd_withdraw)
+
+    verify_p = actions.add_parser("verify", help="check a certificate PDF: signature, DCC, "
+                                                 "the runs' seals, not withdrawn")
+    verify_p.add_argument("pdf", type=Path, metavar="FILE.pdf")
+    verify_p.add_argument("--config", type=Path, metavar="FILE",
+                          help="bench configuration: the store to check the runs against")
+    verify_p.add_argument("--keys", type=Path, metavar="DIR",
+                          help="the keys folder with the lab CA's certificate and CRL "
+                               "(default: keys/ beside the store)")
+    verify_p.add_argument("--json", action="store_true", help="print the checks as JSON")
+    verify_p.set_defaults(func=lazy("certificate_verify", "cmd_verify"))
+
+
+def _out_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                        help="folder for the files (default: the current folder)")
+
+
+def _config_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
 
 
 def integrity_name(number: str) -> str:
@@ -42,6 +117,9 @@ def integrity_name(number: str) -> str:
 
 def certificate_files(cert: Certificate, integrity_runs: Any) -> tuple[bytes, bytes]:
     """The PDF (the DCC and the integrity record attached) and the DCC."""
+    from reports.certificate_pdf import certificate_pdf
+    from reports.dcc import dcc_xml
+
     n = cert.number
     dcc = dcc_xml(cert, country_code=cert.laboratory.country_code)
     integrity = Integrity(tuple(integrity_runs), f"{n}.dcc.xml",
@@ -53,6 +131,8 @@ def certificate_files(cert: Certificate, integrity_runs: Any) -> tuple[bytes, by
 
 def render(cert: Certificate, budget_doc: dict, integrity_runs: Any = ()) -> dict[str, bytes]:
     """Every file of the certificate, by name."""
+    from reports.coefficients import coefficients_csv, coefficients_json
+
     n = cert.number
     pdf, dcc = certificate_files(cert, integrity_runs)
     return {
@@ -120,6 +200,8 @@ def approve(store: Store, keys: KeyStore, number: str, approver: str, *, out: Pa
     """Sign the certificate as ``approver``; refused (UserInputError) unless they are a
     current approver, operated none of its runs, and every run is sealed and trusted.
     ``passphrase()`` is asked only once everything else has been checked."""
+    from reports.pdf_signature import sign_pdf
+
     stored = store.certificate(number)
     _refuse_unless(stored, ("draft",), "approved")
     cert = Certificate.from_dict(stored.document)

@@ -11,12 +11,14 @@ the earlier in-memory comparison of the methods on generated data.
 
 from __future__ import annotations
 
+import argparse
 import datetime as dt
 import io
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from bench.app import arguments as a
 from bench.app.bench_factory import open_bench, sim_operator
 from bench.app.runner import ProgressPrinter, execute_on
 from bench.calibration.evaluation import parameter_errors
@@ -54,6 +56,27 @@ def demo_config(data_dir: Path) -> BenchConfig:
         reference=ReferenceConfig(source="survey", field_uT=ref.total_uT,
                                   dip_deg=ref.dip_deg, declination_deg=ref.declination_deg,
                                   **SURVEY_U))
+
+
+def add_parsers(sub: a.Subparsers) -> None:
+    """``magbench demo``."""
+    demo = sub.add_parser("demo", help="the simulated bench: sweep, multi-position, verification")
+    demo.add_argument("--offline", action="store_true",
+                      help="only compare the methods on generated data, in memory")
+    demo.add_argument("--seed", type=a.SEED, default=0, metavar="N", help="with --offline")
+    demo.add_argument("--iterations", type=a.ITERATIONS, default=600, metavar="N",
+                      help="with --offline")
+    demo.add_argument("--speed", type=a.SPEED, default=DEMO_SPEED, metavar="X",
+                      help="simulated seconds per wall second")
+    demo.set_defaults(func=cmd_demo)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    if args.offline:
+        print(run_offline_demo(seed=args.seed, iterations=args.iterations))
+    else:
+        print(run_demo(speed=args.speed))
+    return 0
 
 
 def run_demo(data_dir: Path = DATA_DIR, speed: float = DEMO_SPEED, quiet: bool = False) -> str:

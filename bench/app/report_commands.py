@@ -15,8 +15,20 @@ import os
 import secrets
 from pathlib import Path
 
+from bench.app import arguments as a
 from bench.app.store_commands import _store
 from bench.errors import UserInputError
+
+
+def add_parsers(sub: a.Subparsers) -> None:
+    """``magbench report``."""
+    report = sub.add_parser("report", help="one run as a self-contained HTML report")
+    report.add_argument("run", metavar="RUN", help="run id or uid (R-YYYYMMDD-NNNN)")
+    report.add_argument("--out", type=Path, metavar="FILE",
+                        help="where to write it (default ./RUN.html, RUN the run's uid)")
+    report.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    report.add_argument("--config", type=Path, metavar="FILE")
+    report.set_defaults(func=cmd_report)
 
 
 def cmd_report(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""``magbench run`` and ``magbench config check``: configuration, drivers, engine, output.
+"""``magbench run`` and ``magbench procedures``: configuration, drivers, engine, output.
 
 Everything that can be checked before the table moves is checked first: the procedure,
 its parameters, the configuration, the scenario.  The engine then guarantees the stop.
@@ -8,45 +8,92 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import json
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING, Any, TextIO
 
+from bench.app import arguments as a
 from bench.app.answerers import TerminalOperator
 from bench.app.bench_factory import (
     SIM_SPEED,
     BenchHandles,
-    connected_sensor,
-    connected_turntable,
-    maybe_simulated,
     open_bench,
     sim_operator,
 )
-from bench.app.key_commands import bench_sealer, keys_folder
-from bench.config import load_config
+from bench.app.key_commands import add_bench_key_options, bench_sealer, keys_folder
+from bench.config import BenchConfig, load_config
 from bench.errors import DeviceUnavailable, Terminated, UserInputError
+from bench.geomag import ReferenceField
 from bench.integrity.chain import Sealer
 from bench.outcomes import RunStatus, Verdict
 from bench.ports import DeviceError, Turntable
 from bench.run import records as rec
 from bench.run.engine import RunSummary, StopRequest, run_procedure
-from bench.store import Store
-from procedures import get_procedure
+from bench.run.operator import Operator
+from bench.run.procedure import Procedure
+from bench.store import RunKey, Store
+from procedures import get_procedure, registry
 
-EXIT_FAILED, EXIT_ABORTED, EXIT_DEVICE = 1, 3, 4
+if TYPE_CHECKING:  # the simulator loads only for a run on it
+    from sim_drivers.scenario import Scenario
+
+EXIT_FAILED, EXIT_ABORTED = 1, 3
+
+ProgressLine = Callable[[str, float | None], None]  # a step's message and the fraction done
+SignalHandler = Callable[[int, FrameType | None], Any]
+
+
+def add_parsers(sub: a.Subparsers) -> None:
+    """``magbench run`` and ``magbench procedures``."""
+    run = sub.add_parser("run", help="run a bench procedure")
+    run.add_argument("procedure", metavar="PROCEDURE",
+                     help="azimuth-sweep, drilling-sim, multi-position, verification or "
+                          "noise-check")
+    run.add_argument("--sim", action="store_true", help="on the simulated bench, in-process")
+    run.add_argument("--config", type=Path, metavar="FILE", help="bench configuration (TOML)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="a procedure parameter (repeatable)")
+    run.add_argument("--speed", type=a.SPEED, default=None, metavar="X",
+                     help="with --sim: simulated seconds per wall second (default 50)")
+    run.add_argument("--lockstep", action="store_true",
+                     help="with --sim: host and simulation share one stepped clock, so the "
+                          "run is the same for the same scenario whatever the machine's load "
+                          "(as fast as the machine allows)")
+    run.add_argument("--scenario", type=Path, metavar="FILE.toml", help="with --sim")
+    run.add_argument("--operator", default=None, help="operator name for the record")
+    run.add_argument("--interactive", action="store_true",
+                     help="with --sim: answer the prompts at the terminal yourself")
+    add_bench_key_options(run, "the run")
+    run.set_defaults(func=run_from_cli)
+
+    procs = sub.add_parser("procedures", help="the procedures and their parameters")
+    procs.add_argument("procedure", nargs="?", metavar="PROCEDURE", help="only this one")
+    procs.set_defaults(func=cmd_procedures)
+
+
+def cmd_procedures(args: argparse.Namespace) -> int:
+    """Each procedure's summary and parameters, read from its parameter model."""
+    names = [args.procedure] if args.procedure else sorted(registry())
+    for name in names:
+        procedure = get_procedure(name)
+        print(f"{procedure.name} {procedure.version}: {procedure.summary}")
+        for info in procedure.parameter_info():
+            limits = f"; {info.limits}" if info.limits else ""
+            print(f"  {info.name}={info.default}  {info.help}{limits}")
+    print("set them with `magbench run PROCEDURE --set KEY=VALUE`")
+    return 0
 
 
 class ProgressPrinter:
     """One line per step, with the fraction done when the procedure knows it."""
 
-    def __init__(self, out: Any = None) -> None:
+    def __init__(self, out: TextIO | None = None) -> None:
         self.out = out or sys.stdout
         self.start = time.monotonic()
 
@@ -56,7 +103,7 @@ class ProgressPrinter:
         self.out.flush()
 
 
-def progress_lines(progress: Callable[[str, float | None], None]) -> rec.Subscriber:
+def progress_lines(progress: ProgressLine) -> rec.Subscriber:
     """A record subscriber that shows steps, log lines and progress as (message, fraction)."""
     def on_record(record: rec.Record) -> None:
         if isinstance(record, rec.Progress) and record.method is not None and \
@@ -100,10 +147,12 @@ def run_from_cli(args: argparse.Namespace) -> int:
     return 0
 
 
-def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, reference: Any,
-            sim: bool, speed: float, scenario: Any = None, operator_name: str | None = None,
-            interactive: bool = False, progress: Any = None, operator: Any = None,
-            lockstep: bool = False, sealer: Sealer | None = None) -> RunSummary:
+def execute(procedure: Procedure, params: Mapping[str, Any], store: Store,
+            config: BenchConfig, reference: ReferenceField, sim: bool, speed: float,
+            scenario: Scenario | None = None, operator_name: str | None = None,
+            interactive: bool = False, progress: ProgressLine | None = None,
+            operator: Operator | None = None, lockstep: bool = False,
+            sealer: Sealer | None = None) -> RunSummary:
     """One run on the configured (or simulated) bench, recorded in ``store``."""
     with open_bench(config, sim=sim, speed=speed, scenario=scenario,
                     lockstep=lockstep) as bench:
@@ -114,9 +163,10 @@ def execute(procedure: Any, params: dict[str, Any], store: Store, config: Any, r
                           operator_name, progress, sealer=sealer)
 
 
-def execute_on(bench: BenchHandles, procedure: Any, params: dict[str, Any], store: Store,
-               reference: Any, operator: Any, operator_name: str | None = None,
-               progress: Any = None, stop: Any = None,
+def execute_on(bench: BenchHandles, procedure: Procedure, params: Mapping[str, Any],
+               store: Store, reference: ReferenceField, operator: Operator,
+               operator_name: str | None = None, progress: ProgressLine | None = None,
+               stop: threading.Event | None = None,
                subscribers: Sequence[rec.Subscriber] = (),
                sealer: Sealer | None = None) -> RunSummary:
     """One run on an open bench (several runs may share one); ``subscribers`` get the run's
@@ -142,7 +192,8 @@ _CLOSE = b"\0"  # to the stopper: the run is over
 
 
 @contextlib.contextmanager
-def signals_stop_the_run(turntable: Turntable, stop: Any, operator: Any) -> Iterator[Any]:
+def signals_stop_the_run(turntable: Turntable, stop: threading.Event, operator: Operator
+                         ) -> Iterator[Operator]:
     """During the block, Ctrl-C (and SIGTERM, where a Python handler takes it today) asks the
     run to stop, as the console's STOP ALL does, instead of raising where it lands; yields
     the operator to use.
@@ -157,8 +208,9 @@ def signals_stop_the_run(turntable: Turntable, stop: Any, operator: Any) -> Iter
     the run does not end).  Outside the main thread, or with a stop that is not a
     ``StopRequest`` (a console's), it does nothing.
     """
-    caught = {s: signal.getsignal(s) for s in RUN_SIGNALS}
-    caught = {s: h for s, h in caught.items() if callable(h)}  # ignored / default: kept
+    installed = {s: signal.getsignal(s) for s in RUN_SIGNALS}
+    caught: dict[int, SignalHandler] = {s: h for s, h in installed.items()
+                                         if callable(h)}  # ignored / default: kept
     if not caught or not isinstance(stop, StopRequest) or \
             threading.current_thread() is not threading.main_thread():
         yield operator
@@ -171,7 +223,7 @@ def signals_stop_the_run(turntable: Turntable, stop: Any, operator: Any) -> Iter
     stopper.start()
     seen = dict.fromkeys(caught, 0)
 
-    def handler(signum: int, frame: Any) -> None:  # the main thread, between bytecodes
+    def handler(signum: int, frame: FrameType | None) -> None:  # the main thread, between bytecodes
         seen[signum] += 1
         if asking is not None and asking.waiting:
             asking.interrupted = True
@@ -214,18 +266,19 @@ class _Asking:
         finally:
             self.waiting = False
 
-    def prompt(self, message: str, kind: str = "info", data: Any = None) -> None:
+    def prompt(self, message: str, kind: str = "info",
+               data: Mapping[str, Any] | None = None) -> None:
         with self._waiting():
             self.operator.prompt(message, kind, data)
 
     def choose(self, message: str, options: Sequence[str], kind: str = "choose",
-               data: Any = None) -> str:
+               data: Mapping[str, Any] | None = None) -> str:
         with self._waiting():
             return self.operator.choose(message, options, kind, data)
 
 
-def _stopper(read_fd: int, turntable: Turntable, stop: StopRequest, caught: dict[int, Any],
-             asking: _Asking | None) -> None:
+def _stopper(read_fd: int, turntable: Turntable, stop: StopRequest,
+             caught: dict[int, SignalHandler], asking: _Asking | None) -> None:
     """The signal's work, off the main thread: the interrupt recorded, the table stopped
     (once: the main thread's handler may have recorded the interrupt first)."""
     acted = False
@@ -246,7 +299,7 @@ def _stopper(read_fd: int, turntable: Turntable, stop: StopRequest, caught: dict
                           "again interrupts at once)", file=sys.stderr, flush=True)
 
 
-def seal_line(store: Store, run: Any, sealer: Sealer | None, keys: Path) -> str:
+def seal_line(store: Store, run: RunKey, sealer: Sealer | None, keys: Path) -> str:
     """Whether the run's records are sealed, in one line."""
     seal = store.seal(run)
     if seal is not None:
@@ -281,56 +334,3 @@ def format_summary(summary: RunSummary, store_path: Path, config_path: Path | No
                  f"details, `magbench export {summary.run.uid} --csv FILE{where}` for the "
                  "samples")
     return "\n".join(lines)
-
-
-CHECK_SCHEMA_VERSION = 1
-
-
-def check_config(path: Path | None, sim: bool, as_json: bool = False) -> int:
-    """Validate the configuration, then talk to each device once, each on its own: one
-    unreachable device does not hide the state of the other.  Exit 4 if any failed."""
-    config = load_config(path)
-    ref = config.reference_field()
-    report: dict[str, Any] = {
-        "schema_version": CHECK_SCHEMA_VERSION,
-        "configuration": {"source": config.source, "valid": True},
-        "reference": {"total_uT": ref.total_uT, "dip_deg": ref.dip_deg,
-                      "declination_deg": ref.declination_deg, "source": ref.source},
-    }
-    lines = [f"configuration: {config.source} — valid",
-             f"reference field: {ref.total_uT:.3f} µT, dip {ref.dip_deg:.2f}°, declination "
-             f"{ref.declination_deg:.2f}° ({ref.source})"]
-    with maybe_simulated(config, sim) as (config, _):
-        report["turntable"], line = _check_turntable(config)
-        lines.append(line)
-        report["sensor"], line = _check_sensor(config)
-        lines.append(line)
-    report["ok"] = report["turntable"]["ok"] and report["sensor"]["ok"]
-    lines.append("all checks passed" if report["ok"] else "some checks FAILED")
-    print(json.dumps(report, indent=2) if as_json else "\n".join(lines))
-    return 0 if report["ok"] else EXIT_DEVICE
-
-
-def _check_turntable(config: Any) -> tuple[dict[str, Any], str]:
-    try:
-        with connected_turntable(config) as turntable:
-            st = turntable.status()
-            ident = turntable.identity()
-    except (DeviceUnavailable, DeviceError) as exc:
-        return {"ok": False, "error": str(exc)}, f"turntable: FAILED — {exc}"
-    doc = {"ok": True, "error": None, "ready": st.ready, "homed": st.all_homed,
-           "estop_open": st.estop_open, "identity": dataclasses.asdict(ident)}
-    return doc, (f"turntable: connected ({'ready' if st.ready else 'not ready'}, "
-                 f"{'homed' if st.all_homed else 'not homed'}, e-stop "
-                 f"{'open' if st.estop_open else 'closed'})")
-
-
-def _check_sensor(config: Any) -> tuple[dict[str, Any], str]:
-    try:
-        with connected_sensor(config) as sensor:
-            ident = sensor.identify()
-    except (DeviceUnavailable, DeviceError) as exc:
-        return {"ok": False, "error": str(exc)}, f"sensor sub: FAILED — {exc}"
-    return ({"ok": True, "error": None, "model": ident.model, "serial": ident.serial,
-             "firmware": ident.firmware},
-            f"sensor sub: {ident.model} serial {ident.serial} firmware {ident.firmware}")

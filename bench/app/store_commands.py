@@ -12,10 +12,39 @@ import argparse
 import sys
 from pathlib import Path
 
+from bench.app import arguments as a
 from bench.app.key_commands import lab_trust
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
 from bench.integrity.verification import verify_run
+
+
+def add_parsers(sub: a.Subparsers) -> None:
+    """``magbench runs``, ``show`` and ``export``."""
+    runs = sub.add_parser("runs", help="list the stored runs")
+    runs.add_argument("--config", type=Path, metavar="FILE")
+    runs.add_argument("--limit", type=int, default=20)
+    runs.add_argument("--json", action="store_true",
+                      help="print the runs as JSON (schema in the README)")
+    runs.set_defaults(func=cmd_runs)
+
+    show = sub.add_parser("show", help="show one run: record, results, checks, events")
+    show.add_argument("run", metavar="RUN", help="run id or uid (R-YYYYMMDD-NNNN)")
+    show.add_argument("--config", type=Path, metavar="FILE")
+    show.add_argument("--json", action="store_true",
+                      help="print run, results, measurements and events as JSON")
+    show.add_argument("--keys", type=Path, metavar="DIR",
+                      help="the keys folder whose lab CA checks the run's seal (default: "
+                           "keys/ beside the store)")
+    show.set_defaults(func=cmd_show)
+
+    export = sub.add_parser("export", help="export a run's samples")
+    export.add_argument("run", metavar="RUN")
+    export.add_argument("--csv", type=Path, required=True, metavar="FILE",
+                        help="the magbench calibrate input format")
+    export.add_argument("--segment", action="append", default=None, metavar="NAME")
+    export.add_argument("--config", type=Path, metavar="FILE")
+    export.set_defaults(func=cmd_export)
 
 
 def _store(config_path: Path | None, config: BenchConfig | None = None):

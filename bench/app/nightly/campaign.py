@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from bench import __version__
+from bench.app import arguments as a
 from bench.app.nightly import execution as ex
 from bench.app.nightly.case import CaseSpec, case_id
 from bench.app.nightly.history import history, judge_cases, trend_rows
@@ -87,6 +88,31 @@ def _out_dir(args: argparse.Namespace) -> tuple[Path, dict[str, Any] | None]:
         raise UserInputError(f"--resume {resume}: no nightly campaign was started there "
                              f"({CAMPAIGN_FILE} missing or unreadable)") from None
     return resume, campaign
+
+
+def add_parsers(sub: a.Subparsers) -> None:
+    """``magbench nightly``."""
+    nightly = sub.add_parser("nightly", help="the nightly simulated bench campaign")
+    nightly.add_argument("--out", type=Path, metavar="DIR",
+                         help="where junit.xml, nightly.json, report.html and kept cases go")
+    nightly.add_argument("--seeds", type=a.SEEDS, default=3, metavar="N",
+                         help="seeds per scenario (default 3)")
+    nightly.add_argument("--workers", type=a.WORKERS, default=None, metavar="N",
+                         help="local worker processes (default: the number of cores)")
+    nightly.add_argument("--scheduler", metavar="ADDRESS",
+                         help="a Dask scheduler, tls://HOST:PORT (runs our code: trusted "
+                              "networks only)")
+    nightly.add_argument("--history", type=Path, metavar="FILE",
+                         help="the trend store (default: the configured store)")
+    nightly.add_argument("--only", metavar="SCENARIO", help="one scenario, by file name")
+    nightly.add_argument("--resume", type=Path, metavar="DIR",
+                         help="continue a night that was killed, in its DIR")
+    nightly.add_argument("--scenarios", type=Path, metavar="DIR",
+                         help="another folder of nightly scenario files")
+    nightly.add_argument("--timeout", type=a.TIMEOUT, default=600.0, metavar="S",
+                         help="per-case timeout, seconds (default 600)")
+    nightly.add_argument("--config", type=Path, metavar="FILE", help="bench configuration")
+    nightly.set_defaults(func=run_nightly)
 
 
 def run_nightly(args: argparse.Namespace) -> int:
