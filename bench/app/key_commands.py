@@ -16,8 +16,8 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
 
+from bench.app.arguments import Subparsers
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
 from bench.integrity.chain import Trust
@@ -195,7 +195,7 @@ def _key_option(parser: argparse.ArgumentParser, whose: str) -> None:
                         help=f"the passphrase of {whose} (else ${KEY_ENV}, else a prompt)")
 
 
-def add_parsers(sub: Any) -> None:
+def add_parsers(sub: Subparsers) -> None:
     """``keys`` and ``approvers``, on the CLI's subcommands."""
     keys = sub.add_parser("keys", help="the lab CA and the bench key")
     keys_sub = keys.add_subparsers(dest="keys_command", required=True, metavar="ACTION")

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.app.arguments import Subparsers
 from bench.app.bench_factory import connected_sensor, maybe_simulated, open_bench
 from bench.app.key_commands import add_bench_key_options, bench_sealer, keys_folder
 from bench.app.runner import EXIT_FAILED, execute_on, seal_line
@@ -39,7 +40,7 @@ TOOL_LOAD = "tool-load"  # the procedure name of a load's run
 _RUN_UID = re.compile(r"^(R-\d{8}-\d{4}|\d+)$")
 
 
-def add_parsers(sub: Any) -> None:
+def add_parsers(sub: Subparsers) -> None:
     """``magbench tool load`` and ``magbench tool read``."""
     tool = sub.add_parser("tool", help="the calibration inside the sensor sub: load, read")
     actions = tool.add_subparsers(dest="tool_command", required=True, metavar="ACTION")
