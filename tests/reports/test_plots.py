@@ -42,6 +42,7 @@ def size(png: bytes) -> tuple[int, int]:
     return image.size
 
 
+@pytest.mark.slow  # six print-size figures: 1.1 CPU-s idle, 2.1 on a loaded machine
 def test_each_figure_is_a_print_sized_png(sweep):
     t, m, angles, fits = sweep
     outer = np.degrees(angles)
