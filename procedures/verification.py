@@ -17,7 +17,13 @@ from bench.outcomes import Verdict, overall
 from bench.reference.stations import CHECKS, station_errors, station_name
 from bench.run import procedure
 from bench.run.plan import Plan
-from bench.run.procedure import APPLIED_KEY, Procedure, RunContext, RunLookup, number_list
+from bench.run.procedure import (
+    AppliedCalibration,
+    Procedure,
+    RunContext,
+    RunLookup,
+    number_list,
+)
 from procedures.common import Planner, move_outer, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")
@@ -61,18 +67,16 @@ class Verification(Procedure):
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         if params["calibration"] == AS_FOUND:
-            source, K, b = None, np.eye(3), np.zeros(3)
-            ctx.log("measuring as found: no calibration applied (K = I, b = 0)",
-                    data={APPLIED_KEY: None, "run": None, "K": K.tolist(),
-                          "b": b.tolist()})
+            applied = AppliedCalibration.as_found()
+            ctx.log("measuring as found: no calibration applied (K = I, b = 0)")
         else:
             cal = ctx.find_calibration(sensor=ctx.sensor_serial,
                                        run=params["calibration"] or None)
-            source, K, b = cal.run, cal.K, cal.b
-            ctx.log(f"verifying the auto calibration of run {source} "
-                    f"(sub {cal.sensor_serial})",
-                    data={APPLIED_KEY: source, "run": source, "K": K.tolist(),
-                          "b": b.tolist()})
+            applied = AppliedCalibration.of(cal)
+            ctx.log(f"verifying the auto calibration of run {cal.run} "
+                    f"(sub {cal.sensor_serial})")
+        ctx.apply_calibration(applied)
+        source, K, b = applied.run, np.asarray(applied.K), np.asarray(applied.b)
         tol = ctx.config.tolerances
         ref = ctx.reference
         bearing = ctx.config.turntable.outer_zero_bearing_deg

@@ -142,7 +142,7 @@ def _reference(run: Run, stored: StoredResult) -> tuple[str | None, float | None
     its start date (UTC, or a day either side for the bench's local date).  Either is given
     only if it matches the result's field and dip; else (None, None) rather than a guess."""
     from bench.geomag import resolve_reference
-    from bench.run.engine import REFERENCE_USED
+    from bench.run.calibrations import REFERENCE_USED
 
     def same(total: Any, dip: Any) -> bool:
         return isinstance(total, int | float) and isinstance(dip, int | float) and \

@@ -24,6 +24,7 @@ from bench.config import BenchConfig, ReferenceConfig, StoreConfig
 from bench.geomag import LAB_LAT_DEG, LAB_LON_DEG, model_field
 from bench.integrity.keys import KeyStore
 from bench.outcomes import RunStatus
+from bench.run.calibrations import auto_result
 from bench.store import Store
 from procedures import get_procedure
 from reports.comparison import compare, format_table, noise_floor, uncalibrated_row
@@ -220,7 +221,7 @@ def _identified(row: dict, stored) -> str:
 def _lab_result(store: Store, rows):
     for name, summary in rows:
         if name == "multi-position" and summary.status == RunStatus.FINISHED:
-            return next((r for r in store.results(summary.run) if r.method == "auto"), None)
+            return auto_result(store, summary.run)
     return None
 
 

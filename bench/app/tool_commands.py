@@ -23,12 +23,13 @@ import numpy as np
 from bench.app.bench_factory import connected_sensor, maybe_simulated, open_bench
 from bench.app.key_commands import add_bench_key_options, bench_sealer, keys_folder
 from bench.app.runner import EXIT_FAILED, execute_on, seal_line
-from bench.certification.builder import applied_calibration, refuse_uncertifiable
+from bench.certification.builder import applied_run, refuse_uncertifiable
 from bench.certification.model import Certificate
 from bench.config import load_config
 from bench.errors import UserInputError
+from bench.run.calibrations import CALIBRATION_PROCEDURE, auto_result
 from bench.run.operator import Operator
-from bench.run.procedure import CALIBRATION_PROCEDURE, Procedure, RunContext
+from bench.run.procedure import Procedure, RunContext
 from bench.store import Store
 from drivers import sensor_calblock as cb
 from drivers import sensor_frames as sf
@@ -92,7 +93,7 @@ def block_from_run(store: Store, key: str, certificate: str = "") -> cb.CalBlock
     if run.procedure != CALIBRATION_PROCEDURE or run.status != "finished":
         raise UserInputError(f"run {run.uid} is a {run.status} {run.procedure} run; give a "
                              f"finished {CALIBRATION_PROCEDURE} calibration or a certificate")
-    auto = next((r for r in store.results(run) if r.method == "auto"), None)
+    auto = auto_result(store, run)
     if auto is None:
         raise UserInputError(f"calibration {run.uid} has no auto result to load")
     if auto.model != "full":
@@ -124,7 +125,7 @@ def block_from_certificate(store: Store, number: str) -> cb.CalBlock:
     if co.model != "full" or co.handedness != "right":
         raise UserInputError(f"certificate {number} states a {co.handedness}-handed "
                              f"{co.model} model; it cannot be loaded")
-    calibration = applied_calibration(store, store.get_run(stored.run_id)) or ""
+    calibration = applied_run(store, store.get_run(stored.run_id)) or ""
     linear = co.thermal_model == "linear"
     return _block(np.asarray(co.K), np.asarray(co.b), cert.item.serial, calibration, number,
                   co.t_ref_c if linear else None, co.db_dT_uT_per_c, co.dk_dT_per_c)

@@ -37,8 +37,8 @@ from bench.integrity.verification import verify_run
 from bench.outcomes import RunStatus
 from bench.reference.samples import SampleSet
 from bench.reference.stations import CHECKS, station_name
-from bench.run.engine import REFERENCE_USED
-from bench.run.procedure import APPLIED_KEY, FITTED_SEGMENTS
+from bench.run.calibrations import REFERENCE_USED, applied_calibration, auto_result
+from bench.run.procedure import FITTED_SEGMENTS
 from bench.store import Store
 from bench.store.schema import Measurement, Run, StoredResult
 
@@ -46,13 +46,9 @@ VERIFICATION, CALIBRATION = "verification", "multi-position"
 CHECK_QUANTITIES = {c.name: c.quantity for c in CHECKS}
 
 
-def applied_calibration(store: Store, run: Run) -> str | None:
+def applied_run(store: Store, run: Run) -> str | None:
     """The uid of the calibration a verification applied; None: it measured as found."""
-    for event in store.events(run):
-        if isinstance(event.data, dict) and APPLIED_KEY in event.data:
-            return event.data[APPLIED_KEY]
-    raise UserInputError(f"run {run.uid} does not say which calibration it applied; "
-                         "verify again with this version of magbench")
+    return applied_calibration(store, run).run
 
 
 def sensor_identity(run: Run) -> dict[str, Any]:
@@ -71,13 +67,13 @@ def check_subject(store: Store, verification: Run) -> tuple[Run, StoredResult]:
     if verification.status != RunStatus.FINISHED:
         raise UserInputError(f"verification {verification.uid} is {verification.status}; "
                              "only a finished verification can be certified")
-    uid = applied_calibration(store, verification)
+    uid = applied_run(store, verification)
     if uid is None:
         raise UserInputError(f"verification {verification.uid} applied no calibration (as "
                              "found); give the as-left verification, and this one as "
                              "--as-found")
     calibration = store.get_run(uid)
-    auto = next((r for r in store.results(calibration) if r.method == "auto"), None)
+    auto = auto_result(store, calibration)
     if calibration.status != RunStatus.FINISHED or auto is None:
         raise UserInputError(f"calibration {uid} is not a finished run with an auto result")
     refuse_uncertifiable(uid, auto)
@@ -116,7 +112,7 @@ def find_as_found(store: Store, verification: Run, calibration_uid: str,
         if sensor_identity(run)["serial"] != serial:
             raise UserInputError(f"--as-found {run.uid} measured sub "
                                  f"{sensor_identity(run)['serial']}, not {serial}")
-        if applied_calibration(store, run) == calibration_uid:
+        if applied_run(store, run) == calibration_uid:
             raise UserInputError(f"--as-found {run.uid} applied the new calibration "
                                  f"{calibration_uid}: that is as left, not as found")
         return run
@@ -126,7 +122,7 @@ def find_as_found(store: Store, verification: Run, calibration_uid: str,
                 != serial:
             continue
         try:
-            if applied_calibration(store, run) != calibration_uid:
+            if applied_run(store, run) != calibration_uid:
                 return run
         except UserInputError:  # a verification from before the key was recorded
             continue
@@ -266,7 +262,7 @@ def build_certificate(store: Store, config: BenchConfig, verification: str, *,
     left = cm.Results(vrun.uid, calibration.uid,
                       checks(store.measurements(vrun), rule, budget.as_mapping()))
     before = None if found is None else cm.Results(
-        found.uid, applied_calibration(store, found) or "none (as found)",
+        found.uid, applied_run(store, found) or "none (as found)",
         checks(store.measurements(found), rule, None))
     statement, recommendation = conformity_statement(left, rule)
     maxima = budget.maximum()

@@ -26,8 +26,6 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, TypeVar
 
-import numpy as np
-
 from bench import __version__
 from bench.acquisition.loop import Acquisition
 from bench.acquisition.pairing import AngleRecorder
@@ -51,8 +49,14 @@ from bench.ports import (
 )
 from bench.reference.samples import SampleSet
 from bench.run import records as rec
+from bench.run.calibrations import (
+    REFERENCE_USED,
+    AppliedCalibration,
+    Calibration,
+    find_calibration,
+)
 from bench.run.operator import Operator, OperatorAbort
-from bench.run.procedure import CALIBRATION_PROCEDURE, Calibration, Procedure
+from bench.run.procedure import Procedure
 from bench.run.store_subscriber import StoreSubscriber
 from bench.store import RunRef, Store
 
@@ -61,9 +65,6 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 MAX_ATTEMPTS = 3
-
-
-REFERENCE_USED = "reference_used"  # the run's bench_config key for the resolved reference
 
 
 class StepFailed(Exception):
@@ -145,30 +146,8 @@ class StoreLookup:
         self.store, self.sensor_serial = store, sensor_serial
 
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
-        """The ``auto`` calibration of the sub with serial ``sensor``: from ``run`` if
-        given (it must be that sub's), else its latest finished multi-position run."""
-        store = self.store
-        if run:
-            found = store.get_run(run)
-            if found.procedure != CALIBRATION_PROCEDURE or found.status != RunStatus.FINISHED:
-                raise UserInputError(f"run {found.uid} is a {found.status} {found.procedure} "
-                                     f"run; give a finished {CALIBRATION_PROCEDURE} run")
-            serial = _sensor_serial(found.devices)
-            if sensor is not None and serial is not None and serial != sensor:
-                raise UserInputError(f"run {found.uid} calibrated sub {serial}, but sub "
-                                     f"{sensor} is on the bench; give a run of this sub")
-        else:
-            found = store.latest_run(CALIBRATION_PROCEDURE, RunStatus.FINISHED,
-                                     sensor_serial=sensor)
-            if found is None:
-                raise UserInputError(f"no finished {CALIBRATION_PROCEDURE} run of sub "
-                                     f"{sensor} to verify; run {CALIBRATION_PROCEDURE} first "
-                                     "or give --set calibration=RUN")
-        auto = next((r for r in store.results(found) if r.method == "auto"), None)
-        if auto is None:
-            raise UserInputError(f"run {found.uid} has no auto result to verify")
-        return Calibration(found.uid, np.asarray(auto.K), np.asarray(auto.b),
-                           _sensor_serial(found.devices))
+        """See ``bench.run.procedure.RunLookup.find_calibration``."""
+        return find_calibration(self.store, sensor, run)
 
 
 class EngineContext:
@@ -228,6 +207,10 @@ class EngineContext:
 
     def record_result(self, result: CalibrationResult) -> None:
         self._emit(rec.CalibrationComputed, result=result)
+
+    def apply_calibration(self, applied: AppliedCalibration) -> None:
+        """See ``bench.run.procedure.RunContext.apply_calibration``."""
+        self._emit(rec.CalibrationApplied, applied=applied)
 
     # --- looking things up -------------------------------------------------------------
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
@@ -298,11 +281,6 @@ class EngineContext:
     def _flush(self) -> None:
         self.acquisition.flush()
         self._store_sub.flush()
-
-
-def _sensor_serial(devices: Mapping[str, Any]) -> str | None:
-    sensor = devices.get("sensor") or {}
-    return sensor.get("serial")
 
 
 def safe_stop(turntable: Turntable | None, ctx: EngineContext | None = None) -> bool:

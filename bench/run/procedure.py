@@ -18,13 +18,17 @@ from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol, TypeVar, g
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from bench.errors import UserInputError
+from bench.run.calibrations import (
+    CALIBRATION_PROCEDURE,
+    AppliedCalibration,
+    Calibration,
+    CalibrationSource,
+)
 from bench.validation import did_you_mean, first_error
 
 if TYPE_CHECKING:
     import threading
     from collections.abc import Callable, Mapping
-
-    import numpy as np
 
     from bench.acquisition.loop import Acquisition
     from bench.calibration.api import CalibrationResult
@@ -35,21 +39,9 @@ if TYPE_CHECKING:
     from bench.run.plan import Plan
 
 T = TypeVar("T")
-CALIBRATION_PROCEDURE = "multi-position"  # whose auto result is a sub's calibration
-# keys of a log line's data that the certificate reads back: the verification names the
-# calibration it applied, the calibration the segments it fitted
-APPLIED_KEY = "calibration_applied"
+# the key of a log line's data that the certificate reads back: the segments a calibration
+# fitted
 FITTED_SEGMENTS = "fitted_segments"
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """A sub's calibration as a verification applies it (``RunLookup.find_calibration``)."""
-
-    run: str  # uid of the run that produced it
-    K: np.ndarray
-    b: np.ndarray
-    sensor_serial: str | None
 
 
 class RunLookup(Protocol):
@@ -93,6 +85,10 @@ class RunContext(RunLookup, Protocol):
 
     def record_result(self, result: CalibrationResult) -> None: ...
 
+    def apply_calibration(self, applied: AppliedCalibration) -> None:
+        """Record what the run applies to the sub's readings (a certificate reads it)."""
+        ...
+
     def prompt(self, message: str, kind: str = "info", **data: Any) -> None: ...
 
     def choose(self, message: str, options: Sequence[str], kind: str = "choose",
@@ -110,6 +106,9 @@ class RunContext(RunLookup, Protocol):
 
     def sample_records(self, segments: Sequence[str] | None = None) -> list[Sample]: ...
 
+
+__all__ = ["CALIBRATION_PROCEDURE", "FITTED_SEGMENTS", "AppliedCalibration", "Calibration",
+           "CalibrationSource", "Parameters", "Procedure", "RunContext", "RunLookup"]
 
 SEED_MAX = 2**32 - 1  # the largest seed the CLI and the procedures accept
 

@@ -21,6 +21,7 @@ from bench.run.plan import Plan
 
 if TYPE_CHECKING:
     from bench.calibration.api import CalibrationResult
+    from bench.run.calibrations import AppliedCalibration
 
 SCHEMA_VERSION = 1
 log = logging.getLogger(__name__)
@@ -157,6 +158,14 @@ class MeasurementTaken(Record):
 class CalibrationComputed(Record):
     kind: ClassVar[str] = "calibration"
     result: CalibrationResult
+
+
+@dataclass(frozen=True)
+class CalibrationApplied(Record):
+    """What the run applies to the sub's readings (a verification's calibration)."""
+
+    kind: ClassVar[str] = "calibration_applied"
+    applied: AppliedCalibration
 
 
 @dataclass(frozen=True)

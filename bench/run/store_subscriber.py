@@ -22,6 +22,7 @@ from bench.errors import StoreWriteError, UserInputError
 from bench.integrity.chain import Sealer
 from bench.outcomes import RunStatus, Verdict
 from bench.run import records as rec
+from bench.run.calibrations import APPLIED_EVENT
 from bench.store import FREE_SPACE_MARGIN_BYTES, RunRef, SampleWriter, Store, StoreError
 
 WRITE_ERRORS = (OSError, sqlite3.Error, StoreError)
@@ -142,6 +143,9 @@ class StoreSubscriber:
                                       record.high, record.verdict, station=record.station)
             case rec.CalibrationComputed():
                 store.add_result(run, record.result)
+            case rec.CalibrationApplied(applied=applied):
+                store.add_event(run, APPLIED_EVENT, f"applied: {applied.describe()}",
+                                applied.to_dict())
             case _:
                 pass  # progress lines are not kept
 

@@ -21,8 +21,9 @@ if TYPE_CHECKING:
 
 from bench.store.files import RunKey, StoreFile, _float_or_none, _json, _json_or_null, _load, _now
 
+# "applied": what a run applied to the sub's readings (``bench.run.calibrations``)
 EVENT_KINDS = ("step", "prompt", "answer", "fault", "recovery", "device", "info", "warning",
-               "error", "log")
+               "error", "log", "applied")
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
 

@@ -21,6 +21,7 @@ from bench.app.bench_factory import sim_operator, table_at_rest
 from bench.calibration.params import apply
 from bench.errors import DeviceUnavailable
 from bench.reference import survey
+from bench.run.calibrations import CalibrationSource, applied_calibration
 from procedures.common import OUTER_ACCEL, move_time
 
 FAST = "rate_deg_s=30"  # a 12.5 s revolution instead of the paper's 60 s
@@ -183,8 +184,9 @@ def test_verification_as_found_applies_no_calibration(bench, store):
                 "azimuths_deg=0,180", "samples_per_station=5")
     assert check.status == "finished", check.outcome
     assert check.results["calibration_run"] is None
-    [log] = [e for e in store.events(check.run) if "as found" in e.message]
-    assert log.data["K"] == np.eye(3).tolist() and log.data["b"] == [0.0, 0.0, 0.0]
+    applied = applied_calibration(store, store.get_run(check.run.uid))  # the typed record
+    assert (applied.source, applied.run) == (CalibrationSource.NONE, None)
+    assert np.array_equal(applied.K, np.eye(3)) and applied.b == (0.0, 0.0, 0.0)
     measurements = store.measurements(check.run)
     assert len(measurements) == 2 * 4
     assert check.verdict == "fail"  # the simulated sub's raw errors exceed the limits
