@@ -244,3 +244,32 @@ class SensorStream(Protocol):
         return []
 
     def close(self) -> None: ...
+
+
+# --- the calibration inside the sub (protocol version 2) --------------------------------
+
+@dataclass(frozen=True)
+class ToolBlock:
+    """The calibration block a sub holds in its own memory, as it reports it."""
+
+    state: str  # "valid", "none" (never committed), "invalid" (its CRC fails), "unsupported"
+    run_uid: str = ""  # the calibration run it came from
+    certificate: str = ""
+    crc32: int = 0
+    K: tuple[float, ...] = ()  # 9 values, row-major, as the sub applies them
+    b: tuple[float, ...] = ()  # µT
+    binary32: bool = False  # the sub stores the values as binary32
+    thermal: bool = False
+    problem: str = ""  # why it is not valid, in words
+
+
+class ToolMemory(Protocol):
+    """A sub's calibration memory and corrected output.  Raises ``DeviceError`` on failure."""
+
+    corrected_flag: int  # the ``Sample.status`` bit of a sample that is corrected output
+
+    def active_block(self) -> ToolBlock: ...
+
+    def set_corrected(self, corrected: bool) -> None:
+        """Data frames carry the sub's corrected output K(m − b) (True) or raw readings."""
+        ...

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from bench.ports import FAULT
+from bench.ports import FAULT, ToolBlock
 from drivers import sensor_calblock as cb
 from drivers import sensor_frames as sf
 from drivers.sensor_sub import SensorCommandError, SensorError, SensorSub
@@ -99,3 +99,28 @@ def load(sub: SensorSub, block: cb.CalBlock) -> LoadOutcome:
                            f"(committed {committed.crc32:08X}), not the one written "
                            f"({written_crc:08X})")
     return LoadOutcome(written_crc, active.crc32, active.block, rewrites)
+
+
+class SubMemory:
+    """The sub's calibration memory behind the core's ``ToolMemory`` port: what a
+    verification of the tool's own output needs (its active block, its output mode)."""
+
+    corrected_flag = sf.CORRECTED
+
+    def __init__(self, sub: SensorSub) -> None:
+        self.sub = sub
+
+    def active_block(self) -> ToolBlock:
+        ident = self.sub.identify()
+        if ident.protocol < sf.CAL_PROTOCOL_VERSION:
+            return ToolBlock("unsupported", problem=f"sub {ident.serial} speaks protocol "
+                             f"{ident.protocol}: it holds no calibration")
+        active = read_active(self.sub)
+        blk = active.block
+        if blk is None:
+            return ToolBlock(active.state.name.lower(), problem=active.problem)
+        return ToolBlock("valid", blk.run_uid, blk.certificate, active.crc32, tuple(blk.K),
+                         tuple(blk.b), blk.binary32, blk.thermal)
+
+    def set_corrected(self, corrected: bool) -> None:
+        self.sub.set_output(corrected)

@@ -230,7 +230,9 @@ def _story(cert: cm.Certificate, width: float,
                       for q in cm.QUANTITIES)
     story += [
         Paragraph("Results as left (after adjustment)", st["h2"]),
-        Paragraph(f"Calibration {cert.as_left.calibration_applied} applied. The expanded "
+        *([Paragraph(_esc(cert.tool.statement), st["body"])] if cert.tool else []),
+        Paragraph(f"Calibration {cert.as_left.calibration_applied} applied"
+                  + (" by the instrument itself" if cert.tool else "") + ". The expanded "
                   f"uncertainty U is the combined standard uncertainty multiplied by the "
                   f"coverage factor k = {cm.COVERAGE_FACTOR:g}, which for a normal "
                   f"distribution corresponds to a coverage probability of about "

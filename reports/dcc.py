@@ -204,6 +204,8 @@ def _administrative_data(root: ET.Element, cert: Certificate, country_code: str)
     data = _sub(statement, "data")
     _quantity(data, "standard uncertainty (k = 1) of the turntable angle",
               trace.encoder_u_deg, "deg", ref_type="magbench_encoderStandardUncertainty")
+    if cert.tool is not None:
+        _statement(statements, "magbench_instrumentLoaded", cert.tool.statement)
     _statement(statements, "magbench_resultsScope",
                "The results relate only to the item calibrated. This certificate shall not "
                "be reproduced except in full.")
@@ -219,7 +221,10 @@ def _verification(parent: ET.Element, cert: Certificate, results: Results,
     _text(result, "name", f"Verification {which}")
     _rich(result, "description",
           f"verification run {results.run}; calibration applied: "
-          f"{results.calibration_applied}. Each value is the error of the sensor sub's "
+          f"{results.calibration_applied}"
+          + (" by the instrument itself, on its own corrected output"
+             if cert.tool is not None and not as_found else "")
+          + ". Each value is the error of the sensor sub's "
           "reading against the reference; a check conforms if |error| <= limit under the "
           "decision rule.")
     _used_method(result, cert.procedure)

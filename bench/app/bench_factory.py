@@ -26,6 +26,7 @@ from bench.errors import DeviceUnavailable, UserInputError
 from bench.run.engine import Devices
 from drivers.modbus_link import Endpoint, LinkTiming
 from drivers.modbus_turntable import ModbusTurntable
+from drivers.sensor_loader import SubMemory
 from drivers.sensor_sub import SensorError, SensorSub
 from drivers.turntable_errors import TurntableError
 
@@ -64,7 +65,8 @@ def open_bench(config: BenchConfig, sim: bool = False, speed: float = SIM_SPEED,
         sensor = stack.enter_context(connected_sensor(config, clock))
         recorder = AngleRecorder(turntable.read_positions, time_resolution_s=0.001,
                                  clock=clock)
-        devices = Devices(turntable, sensor, recorder, clock, config.sensor.rate_hz)
+        devices = Devices(turntable, sensor, recorder, clock, config.sensor.rate_hz,
+                          SubMemory(sensor))
         yield BenchHandles(config, devices, turntable, sensor, simbench)
 
 

@@ -27,7 +27,7 @@ from bench.certification.builder import applied_run, refuse_uncertifiable
 from bench.certification.model import Certificate
 from bench.config import load_config
 from bench.errors import UserInputError
-from bench.run.calibrations import CALIBRATION_PROCEDURE, auto_result
+from bench.run.calibrations import CALIBRATION_PROCEDURE, TOOL_LOAD, auto_result
 from bench.run.operator import Operator
 from bench.run.procedure import Procedure, RunContext
 from bench.store import Store
@@ -36,7 +36,6 @@ from drivers import sensor_frames as sf
 from drivers import sensor_loader as loader
 from drivers.sensor_sub import SensorSub
 
-TOOL_LOAD = "tool-load"  # the procedure name of a load's run
 _RUN_UID = re.compile(r"^(R-\d{8}-\d{4}|\d+)$")
 
 

@@ -21,6 +21,7 @@ from bench import __version__
 from bench.calibration.params import pack
 from bench.certification import model as cm
 from bench.certification.decision import FAIL, PASS, UNDECIDED, Rule
+from bench.certification.tool_budget import tool_budget
 from bench.certification.uncertainty import (
     Budget,
     CalibrationData,
@@ -37,7 +38,12 @@ from bench.integrity.verification import verify_run
 from bench.outcomes import RunStatus
 from bench.reference.samples import SampleSet
 from bench.reference.stations import CHECKS, station_name
-from bench.run.calibrations import REFERENCE_USED, applied_calibration, auto_result
+from bench.run.calibrations import (
+    REFERENCE_USED,
+    CalibrationSource,
+    applied_calibration,
+    auto_result,
+)
 from bench.run.procedure import FITTED_SEGMENTS
 from bench.store import Store
 from bench.store.schema import Measurement, Run, StoredResult
@@ -232,17 +238,41 @@ def verification_stations(store: Store, run: Run) -> list[Station]:
 
 def as_left_budget(store: Store, config: BenchConfig, verification: Run, calibration: Run,
                    auto: StoredResult) -> Budget:
-    """The uncertainty budget of the as-left stations (``bench.certification.uncertainty``)."""
+    """The uncertainty budget of the as-left stations (``bench.certification.uncertainty``;
+    of the instrument's own output: ``bench.certification.tool_budget``)."""
     reference = reference_of(verification)
     result = auto.to_result()
     data = CalibrationData.from_result(fitted_samples(store, calibration), result)
     bearing = ((verification.bench_config or {}).get("turntable") or {}).get(
         "outer_zero_bearing_deg", 0.0)
-    return uncertainty_budget(data, pack(result.K, result.b),
-                              verification_stations(store, verification), reference,
-                              reference_uncertainty(verification, reference, config),
-                              encoder_deg=config.traceability.encoder_u_deg,
+    stations = verification_stations(store, verification)
+    reference_u = reference_uncertainty(verification, reference, config)
+    applied = applied_calibration(store, verification)
+    if applied.source == CalibrationSource.TOOL:
+        return tool_budget(data, applied, stations, reference, reference_u,
+                           encoder_deg=config.traceability.encoder_u_deg,
+                           bearing_deg=float(bearing))
+    return uncertainty_budget(data, pack(result.K, result.b), stations, reference,
+                              reference_u, encoder_deg=config.traceability.encoder_u_deg,
                               bearing_deg=float(bearing))
+
+
+def tool_verification(store: Store, verification: Run) -> cm.ToolVerification | None:
+    """What the certificate says of a verification of the instrument's own output (None for
+    the bench's arithmetic); refused unless a recorded tool-load run loaded the block."""
+    applied = applied_calibration(store, verification)
+    if applied.source != CalibrationSource.TOOL:
+        return None
+    if not applied.load_run:
+        raise UserInputError(f"verification {verification.uid} checked the sub's block "
+                             f"{applied.block_crc}, but no recorded tool-load run loaded it; "
+                             "load it with `magbench tool load` and verify the tool again")
+    storage = "binary32" if applied.binary32 else "binary64"
+    return cm.ToolVerification(
+        applied.load_run, applied.block_crc or "", applied.binary32,
+        f"The coefficients were loaded into the instrument's non-volatile memory (tool-load "
+        f"run {applied.load_run}, block CRC-32 {applied.block_crc}, stored as {storage}) "
+        f"and verified on its own corrected output (verification run {verification.uid}).")
 
 
 def build_certificate(store: Store, config: BenchConfig, verification: str, *,
@@ -289,7 +319,8 @@ def build_certificate(store: Store, config: BenchConfig, verification: str, *,
                                      trace.reference or ref_u.source),
         decision_rule=cm.DecisionRule(d.rule, d.guard_band, rule.statement()),
         as_found=before, as_left=left, coefficients=coefficients(auto), max_U=max_u,
-        conformity=statement, recommendation=recommendation, software_version=__version__)
+        conformity=statement, recommendation=recommendation, software_version=__version__,
+        tool=tool_verification(store, vrun))
     return cert, budget
 
 
@@ -300,6 +331,8 @@ __all__ = ["build_certificate", "check_subject", "checks", "conformity_statement
 def certificate_runs(cert: cm.Certificate) -> list[tuple[str, str]]:
     """(role, uid) of every run the certificate rests on."""
     runs = [("as-left verification", cert.as_left.run), ("calibration", cert.calibration_run)]
+    if cert.tool is not None:
+        runs.append(("tool load", cert.tool.load_run))
     if cert.as_found is not None:
         runs.append(("as-found verification", cert.as_found.run))
     return runs

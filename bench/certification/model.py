@@ -115,6 +115,17 @@ class Coefficients:
 
 
 @dataclass(frozen=True)
+class ToolVerification:
+    """The as-left verification checked the instrument's own corrected output: the
+    coefficients were loaded into it (``magbench tool load``) and verified there."""
+
+    load_run: str  # the tool-load run that wrote, committed and read back the block
+    block_crc: str  # the active block's CRC-32, 8 hex digits
+    binary32: bool  # the instrument stores the coefficients as binary32
+    statement: str  # as the PDF and the DCC state it
+
+
+@dataclass(frozen=True)
 class Approval:
     """Filled by ``certificate approve``; until then the block is blank and every page of
     the PDF says DRAFT."""
@@ -184,6 +195,7 @@ class Certificate:
     approval: Approval = field(default_factory=Approval)
     replaces: str | None = None  # an amendment: the number of the certificate it replaces
     amendment: str | None = None  # why it was amended
+    tool: ToolVerification | None = None  # verified on the instrument's own output
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-ready), the stored and signed form."""

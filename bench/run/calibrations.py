@@ -25,6 +25,7 @@ from bench.store.schema import Run, StoredResult
 
 CALIBRATION_PROCEDURE = "multi-position"  # whose auto result is a sub's calibration
 REFERENCE_USED = "reference_used"  # the run's bench_config key for the resolved reference
+TOOL_LOAD = "tool-load"  # the procedure name of a ``magbench tool load`` run
 APPLIED_EVENT = "applied"  # the event kind that holds a run's AppliedCalibration
 _LEGACY_KEY = "calibration_applied"  # runs recorded before: a log line's data named it
 
@@ -131,12 +132,26 @@ def find_calibration(store: Store, sensor: str | None, run: str | None = None) -
     return Calibration(found.uid, np.asarray(auto.K), np.asarray(auto.b), sensor_serial(found))
 
 
+def find_load_run(store: Store, sensor: str, calibration: str, block_crc: str) -> str | None:
+    """The latest finished, passed tool-load run that loaded calibration ``calibration``
+    into sub ``sensor`` as the block with CRC-32 ``block_crc`` (8 hex digits), or None."""
+    for run in store.list_runs(1000):  # newest first
+        if run.procedure != TOOL_LOAD or run.status != RunStatus.FINISHED or \
+                run.verdict != "pass" or sensor_serial(run) != sensor or \
+                run.parameters.get("calibration") != calibration:
+            continue
+        if any(isinstance(e.data, dict) and e.data.get("block_crc") == block_crc
+               for e in store.events(run)):  # the load's log line (README: JSON output)
+            return run.uid
+    return None
+
+
 def applied_calibration(store: Store, run: Run) -> AppliedCalibration:
     """What a verification applied, as it recorded it; refused (UserInputError) for a run
     that did not record it."""
     for event in store.events(run, APPLIED_EVENT):
         return AppliedCalibration.from_dict(event.data)
-    for event in store.events(run, "log"):  # recorded before the typed record existed
+    for event in store.events(run):  # recorded before the typed record: a log line's data
         if isinstance(event.data, dict) and _LEGACY_KEY in event.data:
             uid = event.data[_LEGACY_KEY]
             if uid is None:

@@ -44,6 +44,7 @@ from bench.ports import (
     DeviceError,
     Sample,
     SensorStream,
+    ToolMemory,
     Turntable,
     TurntableStatus,
 )
@@ -54,6 +55,7 @@ from bench.run.calibrations import (
     AppliedCalibration,
     Calibration,
     find_calibration,
+    find_load_run,
 )
 from bench.run.operator import Operator, OperatorAbort
 from bench.run.procedure import Procedure
@@ -101,6 +103,7 @@ class Devices:
     recorder: AngleRecorder  # polls the turntable's encoders for the pairing
     clock: Clock
     rate_hz: int
+    tool: ToolMemory | None = None  # the sub's calibration memory (protocol 2), if it has one
 
 
 @dataclass
@@ -142,12 +145,17 @@ _KIND_LABELS = {LINK: "lost link", FAULT: "device fault", TIMEOUT: "timed out",
 class StoreLookup:
     """``RunLookup`` over the store: what a procedure may look up, before and during its run."""
 
-    def __init__(self, store: Store, sensor_serial: str | None) -> None:
-        self.store, self.sensor_serial = store, sensor_serial
+    def __init__(self, store: Store, sensor_serial: str | None,
+                 tool: ToolMemory | None = None) -> None:
+        self.store, self.sensor_serial, self.tool = store, sensor_serial, tool
 
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
         """See ``bench.run.procedure.RunLookup.find_calibration``."""
         return find_calibration(self.store, sensor, run)
+
+    def find_load_run(self, sensor: str, calibration: str, block_crc: str) -> str | None:
+        """See ``bench.run.procedure.RunLookup.find_load_run``."""
+        return find_load_run(self.store, sensor, calibration, block_crc)
 
 
 class EngineContext:
@@ -167,10 +175,11 @@ class EngineContext:
         self.reference = reference
         self.params = dict(params)
         self.sensor_serial = sensor_serial
+        self.tool = devices.tool
         self.results: dict[str, Any] = {}
         self.stop = stop  # set by a console's abort button
         self._bus, self._store_sub, self._store = bus, store_sub, store_sub.store
-        self._lookup = StoreLookup(store_sub.store, sensor_serial)
+        self._lookup = StoreLookup(store_sub.store, sensor_serial, devices.tool)
         self.verdicts: list[str] = []
 
     def _emit(self, cls: type[rec.Record], **fields: Any) -> None:
@@ -216,6 +225,9 @@ class EngineContext:
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
         """See ``bench.run.procedure.RunLookup.find_calibration``."""
         return self._lookup.find_calibration(sensor, run)
+
+    def find_load_run(self, sensor: str, calibration: str, block_crc: str) -> str | None:
+        return self._lookup.find_load_run(sensor, calibration, block_crc)
 
     # --- operator ----------------------------------------------------------------------
     def prompt(self, message: str, kind: str = "info", **data: Any) -> None:
@@ -352,7 +364,8 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     """
     store.check_free_space()
     identities = describe(devices)
-    procedure.preflight(StoreLookup(store, identities["sensor"]["serial"]), dict(params))
+    procedure.preflight(StoreLookup(store, identities["sensor"]["serial"], devices.tool),
+                        dict(params))
     operator_name = operator_name or getpass.getuser()
     station = config.station.name
     store_sub = StoreSubscriber(store, sealer)

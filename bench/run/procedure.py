@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from bench.calibration.api import CalibrationResult
     from bench.config import BenchConfig
     from bench.geomag import ReferenceField
-    from bench.ports import Sample, Turntable
+    from bench.ports import Sample, ToolMemory, Turntable
     from bench.reference.samples import SampleSet
     from bench.run.plan import Plan
 
@@ -48,10 +48,15 @@ class RunLookup(Protocol):
     """What a procedure may look up before its run starts (``Procedure.preflight``)."""
 
     sensor_serial: str | None  # the sub on the bench
+    tool: ToolMemory | None  # its calibration memory and corrected output, if it has them
 
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
         """The ``auto`` calibration of the sub with serial ``sensor``: from ``run`` if
         given (it must be that sub's), else its latest finished multi-position run."""
+        ...
+
+    def find_load_run(self, sensor: str, calibration: str, block_crc: str) -> str | None:
+        """The latest recorded tool-load run that loaded this block into this sub."""
         ...
 
 
