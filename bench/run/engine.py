@@ -26,8 +26,6 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, TypeVar
 
-import numpy as np
-
 from bench import __version__
 from bench.acquisition.loop import Acquisition
 from bench.acquisition.pairing import AngleRecorder
@@ -46,13 +44,21 @@ from bench.ports import (
     DeviceError,
     Sample,
     SensorStream,
+    ToolMemory,
     Turntable,
     TurntableStatus,
 )
 from bench.reference.samples import SampleSet
 from bench.run import records as rec
+from bench.run.calibrations import (
+    REFERENCE_USED,
+    AppliedCalibration,
+    Calibration,
+    find_calibration,
+    find_load_run,
+)
 from bench.run.operator import Operator, OperatorAbort
-from bench.run.procedure import CALIBRATION_PROCEDURE, Calibration, Procedure
+from bench.run.procedure import Procedure
 from bench.run.store_subscriber import StoreSubscriber
 from bench.store import RunRef, Store
 
@@ -61,9 +67,6 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 MAX_ATTEMPTS = 3
-
-
-REFERENCE_USED = "reference_used"  # the run's bench_config key for the resolved reference
 
 
 class StepFailed(Exception):
@@ -100,6 +103,7 @@ class Devices:
     recorder: AngleRecorder  # polls the turntable's encoders for the pairing
     clock: Clock
     rate_hz: int
+    tool: ToolMemory | None = None  # the sub's calibration memory (protocol 2), if it has one
 
 
 @dataclass
@@ -141,34 +145,17 @@ _KIND_LABELS = {LINK: "lost link", FAULT: "device fault", TIMEOUT: "timed out",
 class StoreLookup:
     """``RunLookup`` over the store: what a procedure may look up, before and during its run."""
 
-    def __init__(self, store: Store, sensor_serial: str | None) -> None:
-        self.store, self.sensor_serial = store, sensor_serial
+    def __init__(self, store: Store, sensor_serial: str | None,
+                 tool: ToolMemory | None = None) -> None:
+        self.store, self.sensor_serial, self.tool = store, sensor_serial, tool
 
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
-        """The ``auto`` calibration of the sub with serial ``sensor``: from ``run`` if
-        given (it must be that sub's), else its latest finished multi-position run."""
-        store = self.store
-        if run:
-            found = store.get_run(run)
-            if found.procedure != CALIBRATION_PROCEDURE or found.status != RunStatus.FINISHED:
-                raise UserInputError(f"run {found.uid} is a {found.status} {found.procedure} "
-                                     f"run; give a finished {CALIBRATION_PROCEDURE} run")
-            serial = _sensor_serial(found.devices)
-            if sensor is not None and serial is not None and serial != sensor:
-                raise UserInputError(f"run {found.uid} calibrated sub {serial}, but sub "
-                                     f"{sensor} is on the bench; give a run of this sub")
-        else:
-            found = store.latest_run(CALIBRATION_PROCEDURE, RunStatus.FINISHED,
-                                     sensor_serial=sensor)
-            if found is None:
-                raise UserInputError(f"no finished {CALIBRATION_PROCEDURE} run of sub "
-                                     f"{sensor} to verify; run {CALIBRATION_PROCEDURE} first "
-                                     "or give --set calibration=RUN")
-        auto = next((r for r in store.results(found) if r.method == "auto"), None)
-        if auto is None:
-            raise UserInputError(f"run {found.uid} has no auto result to verify")
-        return Calibration(found.uid, np.asarray(auto.K), np.asarray(auto.b),
-                           _sensor_serial(found.devices))
+        """See ``bench.run.procedure.RunLookup.find_calibration``."""
+        return find_calibration(self.store, sensor, run)
+
+    def find_load_run(self, sensor: str, calibration: str, block_crc: str) -> str | None:
+        """See ``bench.run.procedure.RunLookup.find_load_run``."""
+        return find_load_run(self.store, sensor, calibration, block_crc)
 
 
 class EngineContext:
@@ -188,10 +175,11 @@ class EngineContext:
         self.reference = reference
         self.params = dict(params)
         self.sensor_serial = sensor_serial
+        self.tool = devices.tool
         self.results: dict[str, Any] = {}
         self.stop = stop  # set by a console's abort button
         self._bus, self._store_sub, self._store = bus, store_sub, store_sub.store
-        self._lookup = StoreLookup(store_sub.store, sensor_serial)
+        self._lookup = StoreLookup(store_sub.store, sensor_serial, devices.tool)
         self.verdicts: list[str] = []
 
     def _emit(self, cls: type[rec.Record], **fields: Any) -> None:
@@ -229,10 +217,17 @@ class EngineContext:
     def record_result(self, result: CalibrationResult) -> None:
         self._emit(rec.CalibrationComputed, result=result)
 
+    def apply_calibration(self, applied: AppliedCalibration) -> None:
+        """See ``bench.run.procedure.RunContext.apply_calibration``."""
+        self._emit(rec.CalibrationApplied, applied=applied)
+
     # --- looking things up -------------------------------------------------------------
     def find_calibration(self, sensor: str | None, run: str | None = None) -> Calibration:
         """See ``bench.run.procedure.RunLookup.find_calibration``."""
         return self._lookup.find_calibration(sensor, run)
+
+    def find_load_run(self, sensor: str, calibration: str, block_crc: str) -> str | None:
+        return self._lookup.find_load_run(sensor, calibration, block_crc)
 
     # --- operator ----------------------------------------------------------------------
     def prompt(self, message: str, kind: str = "info", **data: Any) -> None:
@@ -298,11 +293,6 @@ class EngineContext:
     def _flush(self) -> None:
         self.acquisition.flush()
         self._store_sub.flush()
-
-
-def _sensor_serial(devices: Mapping[str, Any]) -> str | None:
-    sensor = devices.get("sensor") or {}
-    return sensor.get("serial")
 
 
 def safe_stop(turntable: Turntable | None, ctx: EngineContext | None = None) -> bool:
@@ -374,7 +364,8 @@ def run_procedure(procedure: Procedure, params: Mapping[str, Any], *, store: Sto
     """
     store.check_free_space()
     identities = describe(devices)
-    procedure.preflight(StoreLookup(store, identities["sensor"]["serial"]), dict(params))
+    procedure.preflight(StoreLookup(store, identities["sensor"]["serial"], devices.tool),
+                        dict(params))
     operator_name = operator_name or getpass.getuser()
     station = config.station.name
     store_sub = StoreSubscriber(store, sealer)
