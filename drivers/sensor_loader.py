@@ -91,9 +91,14 @@ def load(sub: SensorSub, block: cb.CalBlock) -> LoadOutcome:
                            f"or reset during the load): nothing was loaded, its active "
                            f"calibration is still {still}; load again") from exc
     active = read_active(sub)
+    if active.problem:  # the sub calls its block valid, but what it sends back is not it
+        raise CalLoadError(f"read-back mismatch: the block read back from the sub is not "
+                           f"the one committed ({written_crc:08X}): "
+                           f"{active.problem.removeprefix('read back: ')}; the sub's memory "
+                           f"does not hold what was written, its block is unusable")
     if active.block is None:
         raise CalLoadError(f"after the commit the sub reports its block "
-                           f"{active.state.name.lower()} {active.problem}".rstrip())
+                           f"{active.state.name.lower()}")
     if active.crc32 != committed.crc32 or not block.matches(active.block):
         raise CalLoadError(f"read-back mismatch: the sub holds block {active.crc32:08X} "
                            f"(committed {committed.crc32:08X}), not the one written "

@@ -67,7 +67,7 @@ class SimulatedBench:
             self.clock, self.motion, self.physics, rate_hz=sc.rate_hz, seed=sc.seed,
             autostart=sc.autostart, drop_probability=sc.drop_probability,
             corrupt_probability=sc.corrupt_probability, state_dir=state_dir,
-            cal_binary32=sc.cal_binary32,
+            cal_binary32=sc.cal_binary32, cal_worn_cell=sc.cal_faults.worn_cell,
             identity=sp.Identity(serial=f"SIM-{sc.seed:06d}", protocol_version=sc.protocol_version,
                                  firmware=f"{sc.protocol_version}.0.0"))
         self.addresses: BenchAddresses | None = None
@@ -85,12 +85,23 @@ class SimulatedBench:
         sensor_path = self.sensor.start()
         if self.scenario.stuck_axis is not None:
             self.sensor.stick_axis(_AXES[self.scenario.stuck_axis])
+        self._arm_cal_faults()
         self.addresses = BenchAddresses(HOST, port, sensor_path, rtu_path)
         if self.scenario.turntable_faults:
             self._fault_thread = self.clock.thread(self._inject_scheduled, "sim-faults",
                                                    phase=DEVICE)
             self._fault_thread.start()
         return self.addresses
+
+    def _arm_cal_faults(self) -> None:
+        """The scenario's calibration-memory faults, each once (the first load meets them)."""
+        faults = self.scenario.cal_faults
+        if faults.power_loss_after_chunks is not None:
+            self.sensor.power_loss(after_chunks=faults.power_loss_after_chunks)
+        elif faults.power_loss_before_commit:
+            self.sensor.power_loss(before_commit=True)
+        if faults.corrupt_chunk:
+            self.sensor.corrupt_next_chunk()
 
     def _inject_scheduled(self) -> None:
         """The scenario's turntable faults, each at its simulated time."""

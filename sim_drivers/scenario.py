@@ -44,6 +44,11 @@ mounting and faults.  Every section and key is optional; no file gives the defau
     serial_drop_probability = 0.0   # per frame
     serial_corrupt_probability = 0.0  # per byte
     stuck_axis = "y"                # a magnetometer axis frozen from the start
+    cal_power_loss_after_chunks = 2 # the sub loses power once, after answering a load's 2nd chunk
+    cal_power_loss_before_commit = false  # … or once, just before the next COMMIT_CAL
+    cal_corrupt_chunk = false       # the first chunk written is stored with a bit flipped
+    cal_worn_cell = 100             # a worn EEPROM cell: a bit of this byte of the stored
+                                    # block reads back inverted (what is read ≠ what was committed)
 
     [[turntable_faults]]            # at simulated t_s: link_drop, stall, following_error,
     t_s = 45.0                      # estop, interlock or local (TurntableSimulator.inject)
@@ -83,7 +88,9 @@ _LAB = {"lat_deg", "lon_deg", "alt_m", "date", "field_uT", "dip_deg", "declinati
 _SENSOR = {"rate_hz", "autostart", "K", "b", "mag_noise_uT", "accel_noise_ms2",
            "outer_zero_true_bearing_deg", "protocol_version", "cal_storage"}
 _MOVE = {"t_s", "magnet", "position_m", "moment_Am2"}
-_FAULTS = {"serial_drop_probability", "serial_corrupt_probability", "stuck_axis"}
+_FAULTS = {"serial_drop_probability", "serial_corrupt_probability", "stuck_axis",
+           "cal_power_loss_after_chunks", "cal_power_loss_before_commit", "cal_corrupt_chunk",
+           "cal_worn_cell"}
 _TABLE_FAULT = {"t_s", "fault", "axis", "duration_s"}
 TABLE_FAULTS = ("link_drop", "stall", "following_error", "estop", "interlock", "local")
 
@@ -96,6 +103,16 @@ class TableFault:
     fault: str
     axis: str | None = None
     duration_s: float | None = None
+
+
+@dataclass(frozen=True)
+class CalFaults:
+    """The sub's calibration-memory faults (``[faults] cal_*``), armed when the bench starts."""
+
+    power_loss_after_chunks: int | None = None  # once, after answering this many WRITE_CALs
+    power_loss_before_commit: bool = False  # once, just before the next COMMIT_CAL
+    corrupt_chunk: bool = False  # the first chunk written is stored with a bit flipped
+    worn_cell: int | None = None  # byte of the stored block with a bit that reads inverted
 
 
 @dataclass
@@ -122,6 +139,7 @@ class Scenario:
     drop_probability: float = 0.0
     corrupt_probability: float = 0.0
     stuck_axis: str | None = None
+    cal_faults: CalFaults = field(default_factory=lambda: CalFaults())
     turntable_faults: list[TableFault] = field(default_factory=list)
 
     def physics(self) -> SensorPhysics:
@@ -216,6 +234,7 @@ def scenario_from_dict(doc: dict[str, Any]) -> Scenario:
     sc.stuck_axis = faults.get("stuck_axis")
     if sc.stuck_axis not in (None, "x", "y", "z"):
         raise ValueError(f"[faults] stuck_axis must be x, y or z, got {sc.stuck_axis!r}")
+    sc.cal_faults = _cal_faults(faults)
     for i, item in enumerate(doc.get("turntable_faults", [])):
         _check_keys(item, _TABLE_FAULT, f"[[turntable_faults]] #{i}")
         fault = TableFault(float(item["t_s"]), str(item["fault"]), item.get("axis"),
@@ -229,6 +248,31 @@ def scenario_from_dict(doc: dict[str, Any]) -> Scenario:
         sc.turntable_faults.append(fault)
     sc.turntable_faults.sort(key=lambda f: f.t_s)
     return sc
+
+
+def _cal_faults(faults: dict[str, Any]) -> CalFaults:
+    from drivers.sensor_calblock import BLOCK_LEN
+
+    after = faults.get("cal_power_loss_after_chunks")
+    if after is not None and (isinstance(after, bool) or not isinstance(after, int)
+                              or after < 1):
+        raise ValueError("[faults] cal_power_loss_after_chunks must be a whole number >= 1 "
+                         f"(the chunk after whose reply the power goes), got {after!r}")
+    cell = faults.get("cal_worn_cell")
+    if cell is not None and (isinstance(cell, bool) or not isinstance(cell, int)
+                             or not 0 <= cell < BLOCK_LEN):
+        raise ValueError(f"[faults] cal_worn_cell must be a byte of the block, 0 to "
+                         f"{BLOCK_LEN - 1}, got {cell!r}")
+    flags = {}
+    for key in ("cal_power_loss_before_commit", "cal_corrupt_chunk"):
+        flags[key] = faults.get(key, False)
+        if not isinstance(flags[key], bool):
+            raise ValueError(f"[faults] {key} must be true or false, got {flags[key]!r}")
+    if after is not None and flags["cal_power_loss_before_commit"]:
+        raise ValueError("[faults] give one of cal_power_loss_after_chunks and "
+                         "cal_power_loss_before_commit: the power is lost once")
+    return CalFaults(after, flags["cal_power_loss_before_commit"], flags["cal_corrupt_chunk"],
+                     cell)
 
 
 def _reference(lab: dict[str, Any]) -> ReferenceField:

@@ -7,7 +7,10 @@ length, the CRC-32 (the block's own and the host's), the layout, the serial.  A 
 command changes nothing.  The non-volatile memory is a file per serial in ``state_dir``
 (written atomically, so a power loss during the write leaves the old block), or, without a
 folder, this object itself.  With ``binary32`` the values are rounded to binary32 when they
-are stored, as many tools' EEPROM does.
+are stored, as many tools' EEPROM does.  ``worn_cell`` is a byte of the non-volatile copy
+one of whose bits no longer holds what is programmed (it reads back inverted): a block
+committed over it reads back different from what was committed, and fails its CRC at the
+next power-up.
 
 ``apply`` is the firmware's correction: B = K diag(1 + k_T ΔT)(m − b − b_T ΔT) in binary64
 on the stored values.
@@ -23,6 +26,8 @@ import numpy as np
 from drivers import sensor_calblock as cb
 from drivers import sensor_frames as sf
 
+WORN_BIT = 0x04  # the bit of ``worn_cell`` that reads back inverted
+
 
 class CalCommandError(Exception):
     """A calibration command the firmware refuses: the ERROR code it answers with."""
@@ -36,8 +41,9 @@ class CalMemory:
     """One sub's calibration memory (staging area, active block, non-volatile copy)."""
 
     def __init__(self, serial: str, state_dir: Path | None = None, *,
-                 binary32: bool = False) -> None:
+                 binary32: bool = False, worn_cell: int | None = None) -> None:
         self.serial, self.state_dir, self.binary32 = serial, state_dir, binary32
+        self.worn_cell = worn_cell
         self._nvm: bytes | None = None  # the non-volatile copy when there is no folder
         self.corrupt_next_chunk = False  # fault: the next chunk is stored with a bit flipped
         self.power_up()
@@ -64,7 +70,8 @@ class CalMemory:
 
     @property
     def active_crc(self) -> int:
-        return cb.block_crc(self.stored) if self.block is not None and self.stored else 0
+        # the block the firmware checked and corrects with (RAM), whatever the memory gives
+        return cb.block_crc(self.block.encode()) if self.block is not None else 0
 
     @property
     def _path(self) -> Path | None:
@@ -73,11 +80,17 @@ class CalMemory:
     def _read_nvm(self) -> bytes | None:
         path = self._path
         if path is None:
-            return self._nvm
-        try:
-            return path.read_bytes()
-        except FileNotFoundError:
-            return None
+            stored = self._nvm
+        else:
+            try:
+                stored = path.read_bytes()
+            except FileNotFoundError:
+                return None
+        if stored is None or self.worn_cell is None or self.worn_cell >= len(stored):
+            return stored
+        worn = bytearray(stored)
+        worn[self.worn_cell] ^= WORN_BIT
+        return bytes(worn)
 
     def _write_nvm(self, block: bytes) -> None:
         path = self._path
@@ -132,12 +145,13 @@ class CalMemory:
             raise CalCommandError(sf.ErrorCode.CAL_SERIAL)
         if self.binary32:
             block = block.as_binary32()
-        stored = block.encode()
-        self._write_nvm(stored)
-        self.stored, self.block, self._given_crc = stored, block, crc
+        self._write_nvm(block.encode())
+        # what READ_CAL sends is what the memory gives back (a worn cell: not what was
+        # written); the firmware corrects with the block it just checked, in RAM
+        self.stored, self.block, self._given_crc = self._read_nvm(), block, crc
         self._staging[:] = bytes(cb.BLOCK_LEN)
         self._written[:] = False
-        return len(stored), self.active_crc
+        return cb.BLOCK_LEN, self.active_crc
 
     def read(self, offset: int, count: int) -> tuple[sf.CalState, int, bytes]:
         """READ_CAL: (state, the active block's length, the bytes asked for)."""

@@ -19,8 +19,9 @@ Protocol version 2 (``identity.protocol_version``; 1 plays a sub without it): th
 memory (``sensor_calmemory.CalMemory``: staging area, checked commit, the active block kept
 per serial in ``state_dir`` across a ``power_cycle``) and the corrected output.  Its faults:
 a power loss after the n-th chunk or before the commit (``power_loss``), a chunk stored with
-a bit flipped (``corrupt_next_chunk``), a corrupted non-volatile copy (``corrupt_stored_block``)
-and another sub on the line (``swap_sub``).
+a bit flipped (``corrupt_next_chunk``), a corrupted non-volatile copy (``corrupt_stored_block``),
+a worn cell of it (``cal_worn_cell``: a bit that reads back inverted) and another sub on the
+line (``swap_sub``); a scenario's ``[faults] cal_*`` keys arm them (``SimulatedBench``).
 """
 
 from __future__ import annotations
@@ -173,7 +174,8 @@ class SensorSubSimulator:
                  identity: sp.Identity | None = None, first_seq: int = 0,
                  drop_probability: float = 0.0, corrupt_probability: float = 0.0,
                  byte_drop_probability: float = 0.0, write_timeout_s: float = 1.0,
-                 state_dir: Path | None = None, cal_binary32: bool = False) -> None:
+                 state_dir: Path | None = None, cal_binary32: bool = False,
+                 cal_worn_cell: int | None = None) -> None:
         if rate_hz not in sp.ALLOWED_RATES_HZ:
             raise ValueError(f"rate_hz must be one of {sp.ALLOWED_RATES_HZ}")
         self.clock, self.table = clock, table
@@ -182,7 +184,8 @@ class SensorSubSimulator:
         self.autostart = autostart
         self.write_timeout_s = write_timeout_s
         self.state_dir, self.cal_binary32 = state_dir, cal_binary32
-        self.cal = CalMemory(self.identity.serial, state_dir, binary32=cal_binary32)
+        self.cal = CalMemory(self.identity.serial, state_dir, binary32=cal_binary32,
+                             worn_cell=cal_worn_cell)
         self._corrected = False  # SET_OUTPUT corrected (raw after power-up)
         self._power_loss: tuple[str, int] | None = None  # ("chunks", n) or ("commit", 0)
         self._rate = rate_hz

@@ -23,6 +23,7 @@ class TruthTap:
     def __init__(self, simbench: Any) -> None:
         self._earth: dict[int, Array] = {}
         self._magnets: dict[int, Array] = {}
+        self._total: dict[int, Array] = {}  # the field as computed (not earth + magnets)
         physics, sensor = simbench.physics, simbench.sensor
         original = physics.sample
 
@@ -36,6 +37,7 @@ class TruthTap:
                 key = round(float(t) * 1e6) - clock0
                 self._earth[key] = B - Bm
                 self._magnets[key] = Bm
+                self._total[key] = B
             return readings
 
         physics.sample = sample
@@ -48,3 +50,11 @@ class TruthTap:
         earth = np.array([self._earth[int(k)] for k in keys[keep]], float).reshape(-1, 3)
         magnets = np.array([self._magnets[int(k)] for k in keys[keep]], float).reshape(-1, 3)
         return keep, earth, magnets
+
+    def field_for(self, samples: Any) -> tuple[Any, Array]:
+        """The samples (a ``SampleSet``) that have a truth, and the total field behind each
+        (N×3, µT, sensor axes): ``reports.comparison``'s truth for bench data."""
+        keep, _, _ = self.truth_for(samples.t_s)
+        keys = np.rint(np.asarray(samples.t_s, float)[keep] * 1e6).astype(np.int64)
+        B = np.array([self._total[int(k)] for k in keys], float).reshape(-1, 3)
+        return samples.subset(keep), B

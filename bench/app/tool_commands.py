@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import re
 import struct
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,7 @@ from bench.certification.model import Certificate
 from bench.config import load_config
 from bench.errors import UserInputError
 from bench.run.calibrations import CALIBRATION_PROCEDURE, TOOL_LOAD, auto_result
+from bench.run.engine import RunSummary
 from bench.run.operator import Operator
 from bench.run.procedure import Procedure, RunContext
 from bench.store import Store
@@ -200,27 +202,44 @@ def cmd_load(args: argparse.Namespace) -> int:
     with Store.open(config.store.path) as store:
         block = block_from_source(store, args.source)
         with open_bench(config, sim=args.sim, lockstep=args.sim, scenario=scenario) as bench:
-            check_sub(bench.sensor, block)
-            operator: Operator = _NoOperator()
-            summary = execute_on(bench, ToolLoad(block, bench.sensor),
-                                 {"source": args.source, "calibration": block.run_uid,
-                                  "certificate": block.certificate or None,
-                                  "serial": block.serial},
-                                 store, config.reference_field(), operator, args.operator,
-                                 lambda message, fraction: None, sealer=sealer)
-        if summary.status == "finished" and summary.verdict == "pass":
-            r = summary.results
-            how = "within binary32 rounding (the sub stores binary32)" if r["binary32"] \
-                else "bit for bit"
-            print(f"loaded calibration {block.run_uid}"
-                  + (f" (certificate {block.certificate})" if block.certificate else "")
-                  + f" into sub {block.serial}: block CRC-32 {r['block_crc']}, read back "
-                    f"{how}; run {summary.run.uid}")
-        else:
-            print(f"NOT loaded: {summary.outcome}; run {summary.run.uid} recorded "
-                  f"{summary.status}")
+            summary = load_into(bench, store, block, args.source, args.operator,
+                                sealer=sealer)
+        print(load_line(block, summary))
         print(seal_line(store, summary.run, sealer, keys_folder(args, config)))
-    return 0 if summary.status == "finished" and summary.verdict == "pass" else EXIT_FAILED
+    return 0 if loaded(summary) else EXIT_FAILED
+
+
+def load_into(bench: Any, store: Store, block: cb.CalBlock, source: str, operator_name: str,
+              operator: Operator | None = None, sealer: Any = None,
+              subscribers: Sequence[Any] = ()) -> RunSummary:
+    """The ``tool-load`` run of ``block`` on an open bench: the sub checked first (refused,
+    UserInputError, before anything is written), then written, committed and read back.
+    The one load of the CLI, the console and the nightly."""
+    check_sub(bench.sensor, block)
+    return execute_on(bench, ToolLoad(block, bench.sensor),
+                      {"source": source, "calibration": block.run_uid,
+                       "certificate": block.certificate or None, "serial": block.serial},
+                      store, bench.config.reference_field(), operator or _NoOperator(),
+                      operator_name, lambda message, fraction: None, sealer=sealer,
+                      subscribers=list(subscribers))
+
+
+def loaded(summary: RunSummary) -> bool:
+    """The block is in the sub, read back as written: the only outcome reported as loaded."""
+    return summary.status == "finished" and summary.verdict == "pass"
+
+
+def load_line(block: cb.CalBlock, summary: RunSummary) -> str:
+    """One line: what is now in the sub, or why nothing was loaded."""
+    if not loaded(summary):
+        return f"NOT loaded: {summary.outcome}; run {summary.run.uid} recorded {summary.status}"
+    r = summary.results
+    how = "within binary32 rounding (the sub stores binary32)" if r["binary32"] \
+        else "bit for bit"
+    return (f"loaded calibration {block.run_uid}"
+            + (f" (certificate {block.certificate})" if block.certificate else "")
+            + f" into sub {block.serial}: block CRC-32 {r['block_crc']}, read back "
+              f"{how}; run {summary.run.uid}")
 
 
 def check_sub(sensor: SensorSub, block: cb.CalBlock) -> None:

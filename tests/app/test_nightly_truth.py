@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 from conftest import run
 
-from bench.app.nightly.case import _TruthTap
+from sim_drivers.truth_tap import TruthTap
 
 OFF_THE_GRID_S = 0.317  # not a multiple of the 50 ms sample period: no stamp lines up by luck
 
@@ -16,10 +16,10 @@ def test_the_truth_tap_matches_every_sample_of_a_sub_whose_clock_was_reset(bench
     bench.clock.sleep(OFF_THE_GRID_S)
     bench.sim.sensor.reset()  # the sub's clock now counts from here
     assert bench.sim.sensor.clock_origin_s == pytest.approx(OFF_THE_GRID_S, abs=1e-6)
-    tap = _TruthTap(bench.sim)
+    tap = TruthTap(bench.sim)
     summary = run(bench, store, "noise-check", "samples=10")
     assert summary.status == "finished", summary.outcome
     samples = store.samples(summary.run)
-    matched, B_true = tap.truth_for(samples)
+    matched, B_true = tap.field_for(samples)
     assert len(samples) >= 10 and len(matched) == len(samples)
     assert B_true.shape == (len(samples), 3)

@@ -1,6 +1,13 @@
 """One nightly case: a scenario, a seed, a procedure, run through the real drivers against
 the simulated bench in lock-step, against its own temporary store.
 
+A case may run several procedures in sequence on one bench and store (``[[nightly.before]]``:
+e.g. calibrate, load the calibration into the sub, verify the sub's own output); the last
+run is the one judged, each run before it must end as its step expects, within its
+attempts.  A ``tool-load`` step is ``magbench tool load`` of the latest calibration before
+it, and the case checks every load against the simulated sub's memory itself: a load
+reported as loaded must have left that very block active, a failed one the previous block.
+
 The case taps the simulator's physics for the noise-free field behind every sample, so
 that accuracy is judged against the truth on the same data: the azimuth error of each
 method beside the error the simulator's true K and b give (``reports.comparison``'s
@@ -10,8 +17,6 @@ samples' CSV and the HTML run report in its directory.
 """
 
 from __future__ import annotations
-
-from bench.outcomes import MEASUREMENT_VERDICTS, RunStatus, Verdict, overall
 
 import logging
 import os
@@ -27,11 +32,13 @@ from typing import Any
 import numpy as np
 
 from bench import __version__
-from bench.run import records as rec
-from bench.app.nightly.scenarios import Check, Injection, NightlyScenario, load
-from bench.app.runner import execute_on
 from bench.app.bench_factory import open_bench, sim_operator, table_at_rest
+from bench.app.nightly.scenarios import TOOL_LOAD, Check, Injection, NightlyScenario, Step, load
+from bench.app.runner import execute_on
 from bench.config import BenchConfig, StoreConfig
+from bench.errors import UserInputError
+from bench.outcomes import RunStatus, Verdict
+from bench.run import records as rec
 from bench.store import Store
 
 # figure → (unit, better); a method's figures are "<method>.<name>"
@@ -46,7 +53,12 @@ CASE_FIGURES = {"floor.azimuth_deg": ("deg", "lower"), "floor.field_rms_nT": ("n
                 "link.frames_rejected": ("frames", "lower"),
                 "link.bad_checksum": ("frames", "lower"), "recoveries": ("count", "lower"),
                 "table_stopped": ("bool", "higher"), "cpu_s": ("s", "lower"),
-                "wall_s": ("s", "lower")}
+                "wall_s": ("s", "lower"),
+                # a case with tool-load steps: its loads, checked against the sub's memory
+                "tool.loads": ("count", "lower"), "tool.loads_failed": ("count", "lower"),
+                "tool.half_loaded_reported": ("count", "lower"),
+                "tool.failed_load_changed_block": ("count", "lower"),
+                "tool.active_is_loaded": ("bool", "higher")}
 TIMING = ("solve_s", "cpu_s", "wall_s")  # depend on the machine: never compared for equality
 
 
@@ -82,33 +94,6 @@ class _Truth:
     B_true: np.ndarray
     rotation_axis: np.ndarray | None
     disturbed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-
-
-class _TruthTap:
-    """Wraps the simulated physics' ``sample``: the true field per device timestamp."""
-
-    def __init__(self, simbench: Any) -> None:
-        self._by_t_us: dict[int, np.ndarray] = {}
-        physics, sensor = simbench.physics, simbench.sensor
-        original = physics.sample
-
-        def sample(t_s: Any, outer: Any, inner: Any) -> Any:
-            readings = original(t_s, outer, inner)
-            # the sub stamps a frame with µs since its clock origin (its last reset); the
-            # physics is sampled at simulated time, so the key is the difference
-            clock0 = round(sensor.clock_origin_s * 1e6)
-            for t, B in zip(np.atleast_1d(t_s), readings.B_true_uT, strict=True):
-                self._by_t_us[round(float(t) * 1e6) - clock0] = B
-            return readings
-
-        physics.sample = sample
-
-    def truth_for(self, samples: Any) -> tuple[Any, np.ndarray]:
-        """The samples that have a truth (all the sub sampled) and their true field."""
-        keys = np.rint(np.asarray(samples.t_s) * 1e6).astype(np.int64)
-        keep = np.array([int(k) in self._by_t_us for k in keys], bool)
-        B = np.array([self._by_t_us[int(k)] for k in keys[keep]], float).reshape(-1, 3)
-        return samples.subset(keep), B
 
 
 def run_case(spec: CaseSpec) -> dict[str, Any]:
@@ -155,6 +140,7 @@ def run_case(spec: CaseSpec) -> dict[str, Any]:
 def _run(nsc: NightlyScenario, spec: CaseSpec, work: Path) -> dict[str, Any]:
     from procedures import get_procedure
     from sim_drivers.scenario import scenario_from_dict
+    from sim_drivers.truth_tap import TruthTap
 
     scenario = scenario_from_dict(dict(nsc.scenario))
     scenario.seed = nsc.base_seed + spec.seed
@@ -168,17 +154,19 @@ def _run(nsc: NightlyScenario, spec: CaseSpec, work: Path) -> dict[str, Any]:
     watchdog.daemon = True
     with Store.open(store_path) as store, \
             open_bench(config, sim=True, lockstep=True, scenario=scenario) as bench:
-        tap = _TruthTap(bench.sim)
+        tap = TruthTap(bench.sim)
         if nsc.byte_drop_probability:
             bench.sim.sensor.set_byte_drop(nsc.byte_drop_probability)
         subscribers: list[rec.Subscriber] = [
             lambda r: ended.append(r) if isinstance(r, rec.RunEnded) else None]
         subscribers += [_injector(bench.sim.sensor, inj) for inj in nsc.injections]
+        sequence = _Sequence(bench, store, tap, scenario, stop, spec.seed)
         watchdog.start()
         try:
+            ready = all(sequence.run_step(i, step) for i, step in enumerate(nsc.before, 1))
             summary = execute_on(bench, procedure, params, store, bench.config.reference_field(),
                                  _operator(bench.sim), "nightly", lambda m, f: None,
-                                 stop=stop, subscribers=subscribers)
+                                 stop=stop, subscribers=subscribers) if ready else None
         finally:
             watchdog.cancel()
         if stop.is_set():
@@ -186,12 +174,126 @@ def _run(nsc: NightlyScenario, spec: CaseSpec, work: Path) -> dict[str, Any]:
                                "stopped")
         at_rest = table_at_rest(bench, poll_s=0.05)
         link = bench.sensor.link_stats()
-        figures = _figures(store, summary, procedure.name, tap, scenario, link)
+        figures = sequence.figures
+        out: dict[str, Any] = {"link": link, "figures": figures}
+        if nsc.before:
+            out["runs"] = sequence.runs
+        if summary is None:
+            last = sequence.runs[-1]
+            return out | {"run_uid": None, "status": None, "verdict": None,
+                          "outcome": f"not run: {last['step']} ended {last['status']} "
+                                     f"({last['outcome']})"}
+        figures.update(_figures(store, summary, procedure.name, tap, scenario, link))
         figures["table_stopped"] = _figure("table_stopped", float(
             at_rest and (not ended or ended[-1].stop_confirmed or summary.status != RunStatus.FINISHED)))
-        return {"run_uid": summary.run.uid, "status": summary.status,
-                "verdict": summary.verdict, "outcome": summary.outcome, "figures": figures,
-                "link": link}
+        if nsc.before:
+            out["runs"].append(_run_doc(f"{nsc.procedure} (judged)", summary, 1))
+        return out | {"run_uid": summary.run.uid, "status": summary.status,
+                      "verdict": summary.verdict, "outcome": summary.outcome}
+
+
+def _run_doc(step: str, summary: Any, attempt: int) -> dict[str, Any]:
+    return {"step": step, "attempt": attempt, "run_uid": summary.run.uid,
+            "status": summary.status, "verdict": summary.verdict, "outcome": summary.outcome}
+
+
+class _Sequence:
+    """The runs before the judged one, on one bench and store: each step repeated until it
+    ends as expected (or its attempts are spent); ``figures`` gathers every run's."""
+
+    def __init__(self, bench: Any, store: Store, tap: Any, scenario: Any,
+                 stop: threading.Event, seed: int) -> None:
+        self.bench, self.store, self.tap, self.scenario = bench, store, tap, scenario
+        self.stop, self.seed = stop, seed
+        self.runs: list[dict[str, Any]] = []
+        self.figures: dict[str, dict[str, Any]] = {}
+        self.calibration: str | None = None  # the latest finished calibration run
+        self.loads: list[_LoadCheck] = []
+
+    def run_step(self, index: int, step: Step) -> bool:
+        """Run ``step``; True when it ended as expected, so the sequence goes on."""
+        name = f"before {index} {step.procedure}"
+        for attempt in range(1, step.attempts + 1):
+            summary = self._load() if step.procedure == TOOL_LOAD else self._procedure(step)
+            if summary is None:  # refused before anything was written
+                return False
+            self.runs.append(_run_doc(name, summary, attempt))
+            if summary.status == step.expect_status and (
+                    step.expect_verdict is None or summary.verdict == step.expect_verdict):
+                return True
+            if self.stop.is_set():
+                return False
+        return False
+
+    def _procedure(self, step: Step) -> Any:
+        from procedures import get_procedure
+
+        procedure = get_procedure(step.procedure)
+        summary = execute_on(self.bench, procedure, procedure.resolve(step.overrides(self.seed)),
+                             self.store, self.bench.config.reference_field(),
+                             _operator(self.bench.sim), "nightly", lambda m, f: None,
+                             stop=self.stop)
+        if procedure.name == "multi-position" and summary.status == RunStatus.FINISHED:
+            self.calibration = summary.run.uid
+        self.figures.update(_figures(self.store, summary, procedure.name, self.tap,
+                                     self.scenario, {}))
+        return summary
+
+    def _load(self) -> Any:
+        from bench.app.tool_commands import block_from_run, load_into
+
+        memory = self.bench.sim.sensor.cal  # the simulated sub's own memory: the truth
+        try:
+            if self.calibration is None:
+                raise UserInputError("no finished calibration before the tool-load step")
+            block = block_from_run(self.store, self.calibration)
+            before = memory.stored
+            summary = load_into(self.bench, self.store, block, self.calibration, "nightly")
+        except UserInputError as exc:
+            self.runs.append({"step": TOOL_LOAD, "attempt": 1, "run_uid": None,
+                              "status": "refused", "verdict": None, "outcome": str(exc)})
+            return None
+        self.loads.append(_LoadCheck.of(self.store, summary.run.uid, block, before, memory))
+        self._load_figures()
+        return summary
+
+    def _load_figures(self) -> None:
+        loads = self.loads
+        reported = [c for c in loads if c.reported_crc is not None]
+        last = reported[-1] if reported else None
+        values = {"tool.loads": len(loads),
+                  "tool.loads_failed": sum(c.reported_crc is None for c in loads),
+                  "tool.half_loaded_reported": sum(not c.active_is_reported for c in reported),
+                  "tool.failed_load_changed_block": sum(
+                      c.reported_crc is None and c.changed for c in loads),
+                  "tool.active_is_loaded": float(last is not None and last is loads[-1]
+                                                 and last.active_is_reported)}
+        for name, value in values.items():
+            self.figures[name] = _figure(name, value)
+
+
+@dataclass(frozen=True)
+class _LoadCheck:
+    """One recorded tool-load run beside what the simulated sub's memory holds after it."""
+
+    run_uid: str
+    reported_crc: str | None  # the block CRC the run reports as loaded (None: not loaded)
+    active_is_reported: bool  # the sub's active block is the written block, with that CRC
+    changed: bool  # the sub's stored block differs from before the run
+
+    @classmethod
+    def of(cls, store: Store, uid: str, block: Any, before: bytes | None,
+           memory: Any) -> _LoadCheck:
+        run = store.get_run(uid)  # as recorded, not as the summary says
+        crcs = [e.data["block_crc"] for e in store.events(run)
+                if isinstance(e.data, dict) and "block_crc" in e.data]
+        reported = crcs[-1] if run.status == RunStatus.FINISHED and run.verdict == Verdict.PASS \
+            and crcs else None
+        active = memory.block
+        is_reported = reported is not None and active is not None and \
+            block.matches(active) and f"{memory.active_crc:08X}" == reported and \
+            memory.stored == active.encode()
+        return cls(uid, reported, is_reported, memory.stored != before)
 
 
 def _operator(simbench: Any) -> Any:
@@ -226,7 +328,7 @@ def _figure(name: str, value: float | None) -> dict[str, Any]:
     return {"value": None if value is None else float(value), "unit": unit, "better": better}
 
 
-def _figures(store: Store, summary: Any, procedure: str, tap: _TruthTap, scenario: Any,
+def _figures(store: Store, summary: Any, procedure: str, tap: Any, scenario: Any,
              link: dict[str, int]) -> dict[str, dict[str, Any]]:
     from reports.comparison import angle_error, noise_floor
 
@@ -245,7 +347,7 @@ def _figures(store: Store, summary: Any, procedure: str, tap: _TruthTap, scenari
     results = store.results(summary.run)
     if not results or len(samples) == 0:
         return figures
-    matched, B_true = tap.truth_for(samples)
+    matched, B_true = tap.field_for(samples)
     single_axis = procedure in ("azimuth-sweep", "drilling-sim")
     truth = _Truth(matched, scenario.errors, B_true,
                    np.array([0.0, 0.0, 1.0]) if single_axis else None)

@@ -14,7 +14,18 @@ which procedure runs, what outcome is expected and which checks (with limits) ap
     [[nightly.checks]]
     metric = "auto.azimuth_vs_floor"                # a figure of the case (nightly.case)
     max = 1.5                                       # or min; a number or "tolerance.<key>"
+    [[nightly.before]]                              # runs first, in order, on the same bench
+    procedure = "multi-position"                    # and store (a case of several runs)
+    parameters = { methods = ["auto"] }
+    expect = { status = "finished" }                # default; the case stops if it is not met
+    [[nightly.before]]
+    procedure = "tool-load"                         # `magbench tool load` of the latest
+    attempts = 2                                    # calibration before it; a run that ends
+                                                    # otherwise than expected is repeated, up
+                                                    # to this many runs (default 1)
 
+The procedure, its expectation, checks and injections are of the last run, the one judged;
+the runs ``before`` it are checks of their own (``before <n> <procedure>: status``).
 The rest of the file is an ordinary scenario (``sim_drivers/scenario.py``); its ``seed`` is
 the base seed, seed N of the campaign adds N to it.
 """
@@ -31,7 +42,10 @@ from bench.outcomes import END_STATUSES, RUN_VERDICTS
 from procedures import get_procedure
 
 DEFAULT_DIR = Path(__file__).resolve().parents[3] / "sim_drivers" / "scenarios" / "nightly"
-_NIGHTLY = {"procedure", "summary", "parameters", "expect", "link", "inject", "checks"}
+_NIGHTLY = {"procedure", "summary", "parameters", "expect", "link", "inject", "checks",
+            "before"}
+_BEFORE = {"procedure", "parameters", "expect", "attempts"}
+TOOL_LOAD = "tool-load"  # not a registered procedure: the block comes from the run before
 _CHECK = {"metric", "max", "min", "name"}
 _INJECT = {"after_samples", "frames", "seq_offset", "t_offset_us", "m_uT"}
 _LINK = {"byte_drop_probability"}
@@ -57,6 +71,20 @@ class Injection:
 
 
 @dataclass(frozen=True)
+class Step:
+    """A run before the judged one: ``attempts`` runs at most until it ends as expected."""
+
+    procedure: str
+    parameters: dict[str, Any]
+    expect_status: str = "finished"
+    expect_verdict: str | None = None
+    attempts: int = 1
+
+    def overrides(self, seed: int) -> list[str]:
+        return _overrides(self.procedure, self.parameters, seed)
+
+
+@dataclass(frozen=True)
 class NightlyScenario:
     name: str  # the file's stem
     path: Path
@@ -70,15 +98,20 @@ class NightlyScenario:
     injections: tuple[Injection, ...] = ()
     byte_drop_probability: float = 0.0
     base_seed: int = field(default=0)
+    before: tuple[Step, ...] = ()
 
     def overrides(self, seed: int) -> list[str]:
         """The procedure's ``key=value`` strings for campaign seed ``seed``."""
-        params = dict(self.parameters)
-        fields = get_procedure(self.procedure).Parameters.model_fields
-        if "seed" in fields and "seed" not in params:
-            params["seed"] = seed
-        return [f"{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
-                for k, v in params.items()]
+        return _overrides(self.procedure, self.parameters, seed)
+
+
+def _overrides(procedure: str, parameters: dict[str, Any], seed: int) -> list[str]:
+    params = dict(parameters)
+    fields = get_procedure(procedure).Parameters.model_fields
+    if "seed" in fields and "seed" not in params:
+        params["seed"] = seed
+    return [f"{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
+            for k, v in params.items()]
 
 
 def load_dir(directory: Path, only: str | None = None) -> list[NightlyScenario]:
@@ -122,14 +155,7 @@ def _parse(path: Path, doc: dict[str, Any]) -> NightlyScenario:
     params = dict(nightly.get("parameters", {}))
     procedure.resolve(NightlyScenario(path.stem, path, "", procedure.name, params, "finished",
                                       None, doc).overrides(0))
-    expect = dict(nightly.get("expect", {}))
-    _keys(expect, {"status", "verdict"}, "[nightly] expect")
-    status = str(expect.get("status", "finished"))
-    verdict = expect.get("verdict")
-    if status not in END_STATUSES:
-        raise ValueError(f"[nightly] expect.status must be one of {', '.join(END_STATUSES)}")
-    if verdict is not None and verdict not in RUN_VERDICTS:
-        raise ValueError(f"[nightly] expect.verdict must be one of {', '.join(RUN_VERDICTS)}")
+    status, verdict = _expect(nightly, "[nightly]")
     link = dict(nightly.get("link", {}))
     _keys(link, _LINK, "[nightly] link")
     p_drop = float(link.get("byte_drop_probability", 0.0))
@@ -143,9 +169,44 @@ def _parse(path: Path, doc: dict[str, Any]) -> NightlyScenario:
                                     int(item.get("seq_offset", 0)),
                                     int(item.get("t_offset_us", 0)),
                                     tuple(item.get("m_uT", Injection.m_uT))))
+    before = tuple(_step(item, i) for i, item in enumerate(nightly.get("before", [])))
+    for i, step in enumerate(before):
+        if step.procedure == TOOL_LOAD and \
+                not any(s.procedure == "multi-position" for s in before[:i]):
+            raise ValueError(f"[[nightly.before]] #{i}: tool-load loads the calibration of a "
+                             "multi-position step before it; there is none")
     return NightlyScenario(path.stem, path, str(nightly.get("summary", path.stem)),
                            procedure.name, params, status, verdict, doc, checks,
-                           tuple(injections), p_drop, int(doc.get("seed", 0)))
+                           tuple(injections), p_drop, int(doc.get("seed", 0)), before)
+
+
+def _expect(section: dict[str, Any], where: str) -> tuple[str, str | None]:
+    expect = dict(section.get("expect", {}))
+    _keys(expect, {"status", "verdict"}, f"{where} expect")
+    status = str(expect.get("status", "finished"))
+    verdict = expect.get("verdict")
+    if status not in END_STATUSES:
+        raise ValueError(f"{where} expect.status must be one of {', '.join(END_STATUSES)}")
+    if verdict is not None and verdict not in RUN_VERDICTS:
+        raise ValueError(f"{where} expect.verdict must be one of {', '.join(RUN_VERDICTS)}")
+    return status, verdict
+
+
+def _step(item: dict[str, Any], i: int) -> Step:
+    where = f"[[nightly.before]] #{i}"
+    _keys(item, _BEFORE, where)
+    name, params = str(item["procedure"]), dict(item.get("parameters", {}))
+    if name == TOOL_LOAD:
+        if params:
+            raise ValueError(f"{where}: tool-load takes no parameters (it loads the latest "
+                             "calibration run before it)")
+    else:
+        get_procedure(name).resolve(_overrides(name, params, 0))
+        name = get_procedure(name).name
+    attempts = item.get("attempts", 1)
+    if isinstance(attempts, bool) or not isinstance(attempts, int) or not 1 <= attempts <= 5:
+        raise ValueError(f"{where}: attempts must be a whole number from 1 to 5")
+    return Step(name, params, *_expect(item, where), attempts)
 
 
 def _check(item: dict[str, Any], i: int) -> Check:
