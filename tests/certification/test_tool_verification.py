@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers.tool_loop import RawTap
 
 from bench.app import cli
 from bench.run.calibrations import CalibrationSource, applied_calibration, auto_result
@@ -23,7 +24,6 @@ SHORT_CALIBRATION = ["--set", "tilts_deg=0,90", "--set", "reclamp_rolls_deg=90",
                      "reclamp_tilts_deg=45", "--set", "rate_deg_s=120"]
 TOOL_STATIONS = ["source=tool", "tilts_deg=30,90", "azimuths_deg=0,180",
                  "samples_per_station=10"]
-B_LSB_UT = 1e-3  # a frame's field count: 1 nT
 
 
 def bench_config(folder: Path) -> Path:
@@ -51,28 +51,6 @@ def test_source_tool_is_refused_before_anything_moves_without_a_block(tmp_path: 
     assert code == 2 and "calibration=none" in err
     code, out, _ = magbench(capsys, "runs", "--config", config)
     assert "verification" not in out  # nothing recorded
-
-
-class RawTap:
-    """The raw reading (µT, as a frame carries it) behind every frame, by device time."""
-
-    def __init__(self, simbench: Any) -> None:
-        self.raw: dict[int, np.ndarray] = {}
-        physics, sensor = simbench.physics, simbench.sensor
-        original = physics.sample
-
-        def sample(t_s: Any, outer: Any, inner: Any) -> Any:
-            readings = original(t_s, outer, inner)
-            clock0 = round(sensor.clock_origin_s * 1e6)
-            m = np.rint(np.asarray(readings.m_uT) / B_LSB_UT) * B_LSB_UT
-            for t, row in zip(np.atleast_1d(t_s), m, strict=True):
-                self.raw[round(float(t) * 1e6) - clock0] = row
-            return readings
-
-        physics.sample = sample
-
-    def of(self, device_time_s: float) -> np.ndarray:
-        return self.raw[round(device_time_s * 1e6)]
 
 
 @pytest.mark.slow
