@@ -25,7 +25,12 @@ from typing import Any
 from bench.app.arguments import Subparsers, date, lazy
 from bench.app.key_commands import KEY_ENV, lab_keys, lab_trust, read_passphrase
 from bench.certification.builder import build_certificate, certificate_runs, run_integrity, today
-from bench.certification.model import Approval, Certificate, Integrity
+from bench.certification.model import (
+    CERTIFICATE_SCHEMA_VERSION,
+    Approval,
+    Certificate,
+    Integrity,
+)
 from bench.config import BenchConfig, load_config
 from bench.errors import UserInputError
 from bench.integrity.chain import Trust
@@ -177,6 +182,7 @@ def amend(store: Store, number: str, *, reason: str, out: Path,
     prefix = old.number.rsplit("-", 2)[0]  # the amendment keeps the original's series
     cert = dataclasses.replace(
         cert, number=store.next_certificate_number(prefix, int(issued[:4])), issued=issued,
+        schema_version=CERTIFICATE_SCHEMA_VERSION,  # written in today's form
         approval=Approval(), replaces=old.number, amendment=reason,
         customer=customer.strip() if customer and customer.strip() else cert.customer,
         received=received.isoformat() if received else cert.received)

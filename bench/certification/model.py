@@ -17,7 +17,11 @@ from typing import Any
 from bench.outcomes import overall
 from bench.reference.stations import CHECKS
 
-CERTIFICATE_SCHEMA_VERSION = 1
+# the stored document's version (``to_dict``): a later version adds keys, never renames or
+# removes one, and every earlier document is still read (``from_dict``: a missing key takes
+# its default) and verified.  2 added ``tool`` (null when not verified on the tool's output;
+# absent from, and read as null on, version 1)
+CERTIFICATE_SCHEMA_VERSION = 2
 INTEGRITY_SCHEMA_VERSION = 1
 COVERAGE_FACTOR = 2.0  # k = 2: about 95 % for a normal distribution
 COVERAGE_PROBABILITY = 0.95
