@@ -258,13 +258,20 @@ def cmd_read(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     with maybe_simulated(config, args.sim, scenario=_scenario(args)) as (config, _), \
             connected_sensor(config) as sensor:
-        ident = sensor.identify()
-        if ident.protocol < sf.CAL_PROTOCOL_VERSION:
-            raise UserInputError(f"sub {ident.serial} speaks protocol {ident.protocol}: it "
-                                 "holds no calibration")
-        active = loader.read_active(sensor)
-    print(format_active(ident.serial, active))
-    return EXIT_FAILED if active.state == sf.CalState.INVALID else 0
+        text, invalid = read_block(sensor)
+    print(text)
+    return EXIT_FAILED if invalid else 0
+
+
+def read_block(sensor: SensorSub) -> tuple[str, bool]:
+    """The sub's active block as ``tool read`` prints it, and whether it is invalid; a
+    protocol-1 sub is refused (UserInputError).  The CLI's and the console's read."""
+    ident = sensor.identify()
+    if ident.protocol < sf.CAL_PROTOCOL_VERSION:
+        raise UserInputError(f"sub {ident.serial} speaks protocol {ident.protocol}: it "
+                             "holds no calibration")
+    active = loader.read_active(sensor)
+    return format_active(ident.serial, active), active.state == sf.CalState.INVALID
 
 
 def format_active(serial: str, active: loader.ActiveBlock) -> str:

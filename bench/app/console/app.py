@@ -26,7 +26,15 @@ from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import Button, ContentSwitcher, DataTable, Footer, RichLog, Static
+from textual.widgets import (
+    Button,
+    ContentSwitcher,
+    DataTable,
+    Footer,
+    Input,
+    RichLog,
+    Static,
+)
 
 from bench.app.bench_factory import SIM_SPEED, BenchHandles, sim_operator
 from bench.app.console.bench_session import BenchSession
@@ -367,14 +375,76 @@ class MagbenchConsole(App):
         self.action_pane("results-pane")
 
     def on_key(self, event: Any) -> None:
-        """w and c act on the run shown in Results (only there: elsewhere they are text)."""
+        """w, c, l and r act on the run shown in Results (only there: elsewhere they are
+        text)."""
         if self.main("#main", ContentSwitcher).current != "results-pane" or \
                 self.screen is not self.screen_stack[0]:
             return
-        if event.key == "w":
-            self.action_write_report()
-        elif event.key == "c":
-            self.action_certificate()
+        actions = {"w": self.action_write_report, "c": self.action_certificate,
+                   "l": self.action_tool_load, "r": self.action_tool_read}
+        if event.key in actions:
+            actions[event.key]()
+
+    # --- the calibration in the sub (tool_commands: the CLI's own code) -----------------------
+    def action_tool_load(self) -> None:
+        """``magbench tool load`` of the run shown, after a confirmation, on the session's
+        bench; the operator is the Run form's."""
+        uid = self.selected_run
+        if uid is None:
+            return
+        operator = self.main("#operator", Input).value.strip()
+        if not operator:
+            self.say("tool load: type your name in the Run form (F2) first: the tool-load "
+                     "run names its operator", "bold red")
+            return
+
+        def confirmed(ok: bool | None) -> None:
+            if ok:
+                self._submit_tool_job("tool load", lambda b, s: self._tool_load(b, s, uid,
+                                                                               operator))
+            else:
+                self.say("not loaded")
+
+        self.push_screen(ConfirmScreen(f"Load calibration {uid} into the sensor sub."),
+                         confirmed)
+
+    def action_tool_read(self) -> None:
+        self._submit_tool_job("tool read", lambda bench, store: self._tool_read(bench))
+
+    def _submit_tool_job(self, label: str, job: Any) -> None:
+        if not self.session.submit(lambda b, s: self._tool_job(label, job, b, s)):
+            self.say(f"{label}: the bench is busy or not open", "bold red")
+            return
+        self.main("#start", Button).disabled = True
+        self.say(f"{label} …")
+
+    def _tool_job(self, label: str, job: Any, bench: BenchHandles, store: Store) -> None:
+        """Session thread: the job's line, or its refusal as one line."""
+        try:
+            text, style = job(bench, store)
+        except Exception as exc:
+            text, style = f"{label}: {one_line(exc)}", "bold red"
+        self._from_worker(self.say, text, style)
+        self._from_worker(self._run_ended)
+
+    def _tool_load(self, bench: BenchHandles, store: Store, uid: str,
+                   operator: str) -> tuple[str, str]:
+        from bench.app import tool_commands as tc
+
+        block = tc.block_from_source(store, uid)
+        summary = tc.load_into(bench, store, block, uid, operator, sealer=self.sealer,
+                               subscribers=[self._event_line])
+        self.last_summary = summary
+        return tc.load_line(block, summary), "" if tc.loaded(summary) else "bold white on red"
+
+    def _tool_read(self, bench: BenchHandles) -> tuple[str, str]:
+        from bench.app import tool_commands as tc
+
+        text, invalid = tc.read_block(bench.sensor)
+        lines = text.splitlines()
+        self._log_lines.extend(lines)  # K, b and their hex: the message line holds four
+        more = " (the block's K and b in the log, F2)" if len(lines) > 1 else ""
+        return lines[0] + more, "bold red" if invalid else ""
 
     def action_write_report(self) -> None:
         if self.selected_run is None:

@@ -17,6 +17,7 @@ from textual.containers import VerticalScroll
 from textual.widgets import DataTable, Static
 
 from bench.outcomes import Verdict
+from bench.run.calibrations import CALIBRATION_PROCEDURE
 from bench.store import Store
 
 # (label, width): 72 columns with their gaps, so 80 columns hold the table and its
@@ -113,6 +114,9 @@ def render_results(run: Any, results: Sequence[Any], measurements: Sequence[Any]
         t.append("\nno results or checks stored for this run\n", style="dim")
     t.append("\nw: write the HTML report   c: issue a certificate (a finished "
              "verification)\n", style="dim")
+    if run.procedure == CALIBRATION_PROCEDURE:
+        t.append("l: load this calibration into the sub   r: read the sub's block\n",
+                 style="dim")
     return t
 
 
