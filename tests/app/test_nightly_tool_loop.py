@@ -74,6 +74,9 @@ def test_the_tool_loop_case_repeats_the_interrupted_load_and_verifies_the_tool(
                      ("before 2 tool-load", 1, "failed", "none"),
                      ("before 2 tool-load", 2, "finished", "pass"),
                      ("verification (judged)", 1, "finished", "pass")]
+    checks = by_name(doc)
+    assert checks["before 1 multi-position: status"]["passed"]
+    assert checks["before 2 tool-load: status"]["value"] == "finished"  # its last try
     lost = doc["runs"][1]["outcome"]
     assert "lost the staged block" in lost and "nothing was loaded" in lost
     assert "still none; load again" in lost
@@ -99,6 +102,7 @@ def test_a_worn_eeprom_cell_fails_the_case_on_the_sub_memory_itself(tmp_path: Pa
     assert doc["status"] is None and doc["outcome"].startswith("not run: before 2 tool-load")
     checks = by_name(doc)
     assert not checks["status"]["passed"]
+    assert not checks["before 2 tool-load: status"]["passed"]
     assert not checks["tool.failed_load_changed_block <= 0"]["passed"]  # the cell is worn
     assert not checks["the repeated load left its block active"]["passed"]
     assert checks["tool.half_loaded_reported <= 0"]["passed"]  # never reported as loaded

@@ -392,6 +392,15 @@ def evaluate_checks(nsc: NightlyScenario, doc: dict[str, Any]) -> list[dict[str,
         out.append({"name": "verdict", "metric": "verdict", "op": "==",
                     "limit": nsc.expect_verdict, "value": doc.get("verdict"),
                     "passed": doc.get("verdict") == nsc.expect_verdict})
+    for i, step in enumerate(nsc.before, 1):  # each run before the judged one, its last try
+        name = f"before {i} {step.procedure}"
+        tries = [r for r in doc.get("runs", []) if r["step"] == name]
+        last = tries[-1] if tries else {}
+        passed = last.get("status") == step.expect_status and (
+            step.expect_verdict is None or last.get("verdict") == step.expect_verdict)
+        out.append({"name": f"{name}: status", "metric": "status", "op": "==",
+                    "limit": step.expect_status, "value": last.get("status"),
+                    "passed": passed})
     compare: dict[str, Callable[[float, float], bool]] = {
         "<=": lambda v, lim: v <= lim, ">=": lambda v, lim: v >= lim}
     for check in nsc.checks:
