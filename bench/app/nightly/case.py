@@ -184,8 +184,8 @@ def _run(nsc: NightlyScenario, spec: CaseSpec, work: Path) -> dict[str, Any]:
                           "outcome": f"not run: {last['step']} ended {last['status']} "
                                      f"({last['outcome']})"}
         figures.update(_figures(store, summary, procedure.name, tap, scenario, link))
-        figures["table_stopped"] = _figure("table_stopped", float(
-            at_rest and (not ended or ended[-1].stop_confirmed or summary.status != RunStatus.FINISHED)))
+        figures["table_stopped"] = _figure("table_stopped", float(at_rest and (
+            not ended or ended[-1].stop_confirmed or summary.status != RunStatus.FINISHED)))
         if nsc.before:
             out["runs"].append(_run_doc(f"{nsc.procedure} (judged)", summary, 1))
         return out | {"run_uid": summary.run.uid, "status": summary.status,

@@ -1,8 +1,9 @@
 """Tonight's figures into the trend table, and each judged against its past nights.
 
-The rule itself is pure math in ``bench.app.nightly.regression``; here are the per-metric floors and the
-store.  Timings depend on the machine, so solver and CPU times get a wide absolute floor and
-a 50 % relative one; wall times (the machine's load) are kept but never judged.
+The rule itself is pure math in ``bench.app.nightly.regression``; here are the per-metric
+floors and the store.  Timings depend on the machine, so solver and CPU times get a wide
+absolute floor and a 50 % relative one; wall times (the machine's load) are kept but never
+judged.
 """
 
 from __future__ import annotations

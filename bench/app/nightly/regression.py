@@ -13,6 +13,7 @@ import math
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
+
 from bench.reference.robust import MAD_TO_SIGMA
 
 WINDOW = 14
