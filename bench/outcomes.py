@@ -1,15 +1,19 @@
-"""How a run ended and what it found: run statuses and verdicts, the one home of both.
+"""How a run ended and what it found: run statuses, verdicts and measurements, the one home
+of each.
 
 They are ``StrEnum``s, so the strings in the store, the JSON (``show --json``) and the
 reports are the values themselves ("finished", "pass"): the public contracts did not change
 when the literals became names.  The verdict of a measurement, of a run and of a
-certificate's checks is computed here and nowhere else.
+certificate's checks is computed here and nowhere else.  ``Measurement`` is the one shape of
+a measured value: the run's record and the store's row derive from it, the reports draw it and
+a certificate's check is made from it.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from dataclasses import dataclass, fields
 from enum import StrEnum
 
 
@@ -47,6 +51,35 @@ def within(value: float, low: float | None, high: float | None) -> Verdict:
     ok = math.isfinite(value) and (low is None or value >= low) and \
         (high is None or value <= high)
     return Verdict.PASS if ok else Verdict.FAIL
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """A measured value, its limits (either may be open) and the verdict it was given.
+
+    ``bench.run.records.MeasurementTaken`` adds the run and the time it was taken,
+    ``bench.store.StoredMeasurement`` the row's keys and when it was stored; neither restates
+    these fields."""
+
+    name: str
+    value: float
+    unit: str
+    low: float | None
+    high: float | None
+    verdict: Verdict  # pass, fail (``MEASUREMENT_VERDICTS``)
+    station: str | None  # the verification station, where there is one
+
+    @classmethod
+    def taken(cls, name: str, value: float, unit: str, low: float | None = None,
+              high: float | None = None, station: str | None = None) -> Measurement:
+        """The measurement with the verdict its limits give (``within``)."""
+        value = float(value)
+        return cls(name, value, unit, low, high, within(value, low, high), station)
+
+    def as_measurement(self) -> dict[str, object]:
+        """Its measurement's fields by name, without what a record or a row that derives
+        from it adds (to build one from the other)."""
+        return {f.name: getattr(self, f.name) for f in fields(Measurement)}
 
 
 def overall(verdicts: Iterable[str]) -> Verdict:

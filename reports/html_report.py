@@ -23,10 +23,10 @@ import numpy as np
 
 from bench import __version__
 from bench.calibration.params import PARAM_NAMES
-from bench.outcomes import MEASUREMENT_VERDICTS, Verdict
+from bench.outcomes import MEASUREMENT_VERDICTS, Measurement, Verdict
 from bench.reference import survey
 from bench.reference.samples import SampleSet
-from bench.store import Event, Measurement, Run, Store, StoredResult
+from bench.store import Event, Run, Store, StoredResult
 from reports import plots
 from reports.run_report import result_json, state_text
 

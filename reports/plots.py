@@ -21,7 +21,6 @@ from __future__ import annotations
 import io
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -31,7 +30,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 from numpy.typing import ArrayLike, NDArray
 
-from bench.outcomes import Verdict
+from bench.outcomes import Measurement, Verdict
 from bench.reference.coverage import SECTIONS, field_directions, section_centres, visited_sections
 
 Array = NDArray[np.float64]
@@ -58,18 +57,6 @@ class Fit:
 
     def apply(self, m: ArrayLike) -> Array:
         return (np.asarray(m, float) - self.b) @ self.K.T
-
-
-class Check(Protocol):
-    """A verification measurement as stored (``bench.store.Measurement``)."""
-
-    name: str
-    value: float
-    unit: str
-    low: float | None
-    high: float | None
-    verdict: str
-    station: str | None
 
 
 def colour(label: str) -> str:
@@ -318,7 +305,7 @@ def _lon_lat(d: Array) -> tuple[Array, Array]:
 
 
 # --- verification stations -------------------------------------------------------------
-def verification(checks: Sequence[Check]) -> bytes | None:
+def verification(checks: Sequence[Measurement]) -> bytes | None:
     """Each station's error against its limits, one panel per quantity (total field, dip,
     inclination, azimuth); a failed check is a red cross, a passed one a green dot."""
     if not checks:
@@ -416,6 +403,6 @@ def _png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-__all__ = ["DPI", "SAMPLE_AXIS", "TIME_AXIS", "WIDTH_IN", "Check", "Fit", "azimuth_error",
+__all__ = ["DPI", "SAMPLE_AXIS", "TIME_AXIS", "WIDTH_IN", "Fit", "azimuth_error",
            "colour", "convergence", "coverage", "field_error", "heading_error",
            "horizontal_circle", "verification"]

@@ -35,7 +35,7 @@ from bench.errors import UserInputError
 from bench.geomag import ReferenceField
 from bench.integrity.chain import Trust
 from bench.integrity.verification import verify_run
-from bench.outcomes import RunStatus
+from bench.outcomes import Measurement, RunStatus
 from bench.reference.samples import SampleSet
 from bench.reference.stations import CHECKS, station_name
 from bench.run.calibrations import (
@@ -46,7 +46,7 @@ from bench.run.calibrations import (
 )
 from bench.run.procedure import FITTED_SEGMENTS
 from bench.store import Store
-from bench.store.schema import Measurement, Run, StoredResult
+from bench.store.schema import Run, StoredResult
 
 VERIFICATION, CALIBRATION = "verification", "multi-position"
 CHECK_QUANTITIES = {c.name: c.quantity for c in CHECKS}
@@ -144,8 +144,7 @@ def checks(measurements: Sequence[Measurement], rule: Rule,
         if quantity is None or m.high is None:
             continue
         u = None if U is None else U.get((m.station or "", quantity))
-        out.append(cm.Check(m.station or "", quantity, m.unit, m.value, m.high, u,
-                            rule.verdict(m.value, m.high, u)))
+        out.append(cm.Check.of(m, quantity, u, rule.verdict(m.value, m.high, u)))
     return tuple(out)
 
 

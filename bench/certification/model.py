@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from bench.outcomes import overall
+from bench.outcomes import Measurement, overall
 from bench.reference.stations import CHECKS
 
 CERTIFICATE_SCHEMA_VERSION = 1
@@ -75,7 +75,10 @@ class DecisionRule:
 @dataclass(frozen=True)
 class Check:
     """One quantity at one station: the error against its limit, with U and the verdict
-    under the decision rule (``pass``, ``fail`` or ``undecided``)."""
+    under the decision rule (``pass``, ``fail`` or ``undecided``).
+
+    Made from a stored ``bench.outcomes.Measurement`` (``of``); its fields are the signed
+    certificate format's, so they keep their names."""
 
     station: str
     quantity: str
@@ -84,6 +87,13 @@ class Check:
     limit: float
     U: float | None  # expanded (k = 2); None where not evaluated (as found)
     verdict: str
+
+    @classmethod
+    def of(cls, m: Measurement, quantity: str, U: float | None, verdict: str) -> Check:
+        """The check of a measurement with an upper limit: its value is the error."""
+        if m.high is None:
+            raise ValueError(f"{m.name}: a certificate checks a value against its limit")
+        return cls(m.station or "", quantity, m.unit, m.value, m.high, U, verdict)
 
 
 @dataclass(frozen=True)

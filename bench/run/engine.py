@@ -34,7 +34,7 @@ from bench.config import BenchConfig
 from bench.errors import StoreWriteError, Terminated, UserInputError
 from bench.geomag import ReferenceField
 from bench.integrity.chain import Sealer
-from bench.outcomes import RunStatus, Verdict, run_verdict, within
+from bench.outcomes import Measurement, RunStatus, Verdict, run_verdict
 from bench.ports import (
     FAULT,
     LINK,
@@ -207,12 +207,10 @@ class EngineContext:
     def measure(self, name: str, value: float, unit: str, low: float | None = None,
                 high: float | None = None, station: str | None = None) -> Verdict:
         """Record a measured value with its limits; returns the verdict (pass/fail)."""
-        value = float(value)
-        verdict = within(value, low, high)
-        self.verdicts.append(verdict)
-        self._emit(rec.MeasurementTaken, name=name, value=value, unit=unit, low=low,
-                   high=high, verdict=verdict, station=station)
-        return verdict
+        measurement = Measurement.taken(name, value, unit, low, high, station)
+        self.verdicts.append(measurement.verdict)
+        self._emit(rec.MeasurementTaken, **measurement.as_measurement())
+        return measurement.verdict
 
     def record_result(self, result: CalibrationResult) -> None:
         self._emit(rec.CalibrationComputed, result=result)

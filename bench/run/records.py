@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from bench.outcomes import Measurement
 from bench.ports import Sample
 from bench.run.plan import Plan
 
@@ -141,17 +142,11 @@ class SampleBatch(Record):
 
 
 @dataclass(frozen=True)
-class MeasurementTaken(Record):
-    """A measured value, its limits and the verdict the engine computed from them."""
+class MeasurementTaken(Measurement, Record):
+    """A measurement (its value, limits and the verdict the engine computed from them),
+    taken in a run: the run and the time come first, as in every record."""
 
     kind: ClassVar[str] = "measurement"
-    name: str
-    value: float
-    unit: str
-    low: float | None
-    high: float | None
-    verdict: str  # pass, fail
-    station: str | None = None
 
 
 @dataclass(frozen=True)

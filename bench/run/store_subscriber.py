@@ -139,8 +139,7 @@ class StoreSubscriber:
                 store.add_event(run, "device", f"{record.device}: {record.message}",
                                 dict(record.data) or None)
             case rec.MeasurementTaken():
-                store.add_measurement(run, record.name, record.value, record.unit, record.low,
-                                      record.high, record.verdict, station=record.station)
+                store.add_measurement(run, record)
             case rec.CalibrationComputed():
                 store.add_result(run, record.result)
             case rec.CalibrationApplied(applied=applied):

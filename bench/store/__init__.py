@@ -39,10 +39,10 @@ from bench.store.schema import (
     AuditEntry,
     CertificateAction,
     Event,
-    Measurement,
     Run,
     RunRef,
     StoredCertificate,
+    StoredMeasurement,
     StoredResult,
     TrendRow,
 )
@@ -59,6 +59,6 @@ class Store(Runs, Samples, RunData, ChainLinks, Certificates, Trends, StoreFile)
 
 __all__ = ["EVENT_KINDS", "FREE_SPACE_MARGIN_BYTES", "INTERRUPTED_OUTCOME",
            "LOG_LEVELS", "AuditEntry", "CertificateAction", "CertificateNumberTaken",
-           "Event", "Measurement", "Run", "RunKey", "RunRef", "SampleWriter", "Store",
-           "StoreError", "StoredCertificate", "StoredResult", "TrendRow", "WriterStats",
+           "Event", "Run", "RunKey", "RunRef", "SampleWriter", "Store", "StoreError",
+           "StoredCertificate", "StoredMeasurement", "StoredResult", "TrendRow", "WriterStats",
            "default_store_path"]

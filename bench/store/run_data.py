@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bench.outcomes import MEASUREMENT_VERDICTS
+from bench.outcomes import MEASUREMENT_VERDICTS, Measurement, Verdict
 from bench.store.schema import (
     Event,
-    Measurement,
+    StoredMeasurement,
     StoredResult,
 )
 
@@ -97,30 +97,29 @@ class RunData(StoreFile):
             None if r["history"] is None else np.array(json.loads(r["history"]), dtype=float),
             json.loads(r["notes"]), **_details(r["details"])) for r in rows]
 
-    def add_measurement(self, run: RunKey, name: str, value: float, unit: str,
-                        low: float | None, high: float | None, verdict: str,
-                        station: str | None = None) -> int:
-        """Store a verification check as taken: value, unit, limits and the verdict given."""
-        if verdict not in MEASUREMENT_VERDICTS:
-            raise ValueError(f"verdict must be 'pass' or 'fail', not {verdict!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"measurement {name!r}: value {value} is not a finite number")
+    def add_measurement(self, run: RunKey, m: Measurement) -> int:
+        """Store a measurement as taken: value, unit, limits and the verdict given."""
+        if m.verdict not in MEASUREMENT_VERDICTS:
+            raise ValueError(f"verdict must be 'pass' or 'fail', not {m.verdict!r}")
+        if not math.isfinite(m.value):
+            raise ValueError(f"measurement {m.name!r}: value {m.value} is not a finite number")
         ref = self._ref(run)
         with self._tx() as conn:
             cur = conn.execute(
                 "INSERT INTO measurements (run_id, name, value, unit, low, high, verdict, "
                 "station, t) VALUES (?,?,?,?,?,?,?,?,?)",
-                (ref.id, name, float(value), unit, _float_or_none(low), _float_or_none(high),
-                 verdict, station, _now()))
+                (ref.id, m.name, float(m.value), m.unit, _float_or_none(m.low),
+                 _float_or_none(m.high), str(m.verdict), m.station, _now()))
             measurement_id = int(cur.lastrowid)
             self._link(conn, ref.id, {"measurements": (measurement_id, measurement_id)})
         return measurement_id
 
-    def measurements(self, run: RunKey) -> list[Measurement]:
+    def measurements(self, run: RunKey) -> list[StoredMeasurement]:
         rows = self._query("SELECT * FROM measurements WHERE run_id = ? ORDER BY id",
                            (self._ref(run).id,))
-        return [Measurement(r["id"], r["run_id"], r["name"], r["value"], r["unit"], r["low"],
-                            r["high"], r["verdict"], r["station"], r["t"]) for r in rows]
+        return [StoredMeasurement(r["id"], r["run_id"], r["name"], r["value"], r["unit"],
+                                  r["low"], r["high"], Verdict(r["verdict"]), r["station"],
+                                  r["t"]) for r in rows]
 
 
 def _details(text: str | None) -> dict[str, Any]:

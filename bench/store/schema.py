@@ -24,7 +24,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bench.errors import UserInputError
-from bench.outcomes import MEASUREMENT_VERDICTS, RUN_STATUSES, RUN_VERDICTS, run_state
+from bench.outcomes import (
+    MEASUREMENT_VERDICTS,
+    RUN_STATUSES,
+    RUN_VERDICTS,
+    Measurement,
+    run_state,
+)
 
 if TYPE_CHECKING:
     from bench.calibration.api import CalibrationResult
@@ -327,16 +333,17 @@ class Event:
 
 
 @dataclass(frozen=True)
-class Measurement:
+class RunRowKey:
+    """The key of a row in one of a run's tables (first in its JSON, as in the table)."""
+
     id: int
     run_id: int
-    name: str
-    value: float
-    unit: str
-    low: float | None
-    high: float | None
-    verdict: str
-    station: str | None
+
+
+@dataclass(frozen=True)
+class StoredMeasurement(Measurement, RunRowKey):
+    """A measurement as stored: the row's keys, the measurement, when it was stored."""
+
     t: str
 
 

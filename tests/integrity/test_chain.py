@@ -31,6 +31,7 @@ from bench.integrity.chain import (
 )
 from bench.integrity.keys import KeySigner, KeyStore
 from bench.integrity.verification import verify_run
+from bench.outcomes import Measurement
 from bench.store import RunRef, Store
 from tests.store.test_store import made_result, new_run, rows_of, write
 
@@ -64,7 +65,8 @@ def sealed_run(store: Store, keys: KeyStore) -> RunRef:
     write(store, ref, rows_of(full_attitude(n=60).samples))
     store.add_event(ref, "step", "rotate", {"attempt": 1})
     store.add_result(ref, made_result())
-    store.add_measurement(ref, "heading error", 0.12, "deg", -0.5, 0.5, "pass", "st 1")
+    store.add_measurement(ref, Measurement("heading error", 0.12, "deg", -0.5, 0.5, "pass",
+                                           "st 1"))
     store.finish_run(ref, "finished", "completed", "pass", keys.bench_signer(BENCH_PW))
     return ref
 

@@ -8,12 +8,12 @@ import io
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from bench.outcomes import Measurement
 from reports import plots
 
 F, DIP = 52.9, 53.9
@@ -57,10 +57,10 @@ def test_each_figure_is_a_print_sized_png(sweep):
                                           "iso": np.geomspace(1e7, 1e2, 50)}),
         "coverage": plots.coverage(m),
         "verification": plots.verification([
-            Check("total field error", 12.0, "nT", -300, 300, "pass", "inc 30 az 0"),
-            Check("total field error", 420.0, "nT", -300, 300, "fail", "inc 60 az 0"),
-            Check("azimuth error", 0.1, "deg", -0.5, 0.5, "pass", "inc 30 az 0"),
-            Check("azimuth error", -0.2, "deg", -0.5, 0.5, "pass", "inc 60 az 0")]),
+            Measurement("total field error", 12.0, "nT", -300, 300, "pass", "inc 30 az 0"),
+            Measurement("total field error", 420.0, "nT", -300, 300, "fail", "inc 60 az 0"),
+            Measurement("azimuth error", 0.1, "deg", -0.5, 0.5, "pass", "inc 30 az 0"),
+            Measurement("azimuth error", -0.2, "deg", -0.5, 0.5, "pass", "inc 60 az 0")]),
     }
     for name, png in pngs.items():
         assert png is not None, name
@@ -109,17 +109,6 @@ def test_the_same_data_give_the_same_bytes_from_threads(sweep):
 def test_method_colours_are_the_same_in_every_figure():
     assert plots.colour("lm") == plots.colour("lm#2") != plots.colour("iso")
     assert plots.colour("unknown") == "tab:gray"
-
-
-@dataclass
-class Check:
-    name: str
-    value: float
-    unit: str
-    low: float | None
-    high: float | None
-    verdict: str
-    station: str | None
 
 
 def test_a_long_trace_is_thinned_without_losing_its_spikes_or_gaps():

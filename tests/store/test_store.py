@@ -28,6 +28,7 @@ from bench import __version__
 from bench.calibration.api import CalibrationResult
 from bench.calibration.observability import Observability
 from bench.errors import UserInputError
+from bench.outcomes import Measurement
 from bench.ports import Sample
 from bench.reference.samples import SampleSet, load_csv
 from bench.store import (
@@ -451,16 +452,17 @@ def test_a_real_solver_result_round_trips(store: Store) -> None:
 
 def test_measurements_are_stored_as_taken(store: Store) -> None:
     ref = new_run(store)
-    store.add_measurement(ref, "total field error", 0.12, "uT", -0.3, 0.3, "pass", "inc 90 az 0")
-    store.add_measurement(ref, "dip error", 0.31, "deg", None, 0.25, "fail")
+    store.add_measurement(ref, Measurement("total field error", 0.12, "uT", -0.3, 0.3, "pass",
+                                           "inc 90 az 0"))
+    store.add_measurement(ref, Measurement("dip error", 0.31, "deg", None, 0.25, "fail", None))
     got = store.measurements(ref)
     assert [(m.name, m.value, m.unit, m.low, m.high, m.verdict, m.station) for m in got] == [
         ("total field error", 0.12, "uT", -0.3, 0.3, "pass", "inc 90 az 0"),
         ("dip error", 0.31, "deg", None, 0.25, "fail", None)]
     with pytest.raises(ValueError, match="verdict"):
-        store.add_measurement(ref, "x", 1.0, "uT", 0, 2, "ok")
+        store.add_measurement(ref, Measurement("x", 1.0, "uT", 0, 2, "ok", None))
     with pytest.raises(ValueError, match="not a finite number"):
-        store.add_measurement(ref, "x", float("nan"), "uT", 0, 2, "fail")
+        store.add_measurement(ref, Measurement("x", float("nan"), "uT", 0, 2, "fail", None))
 
 
 def test_the_audit_trail_follows_the_run(store: Store, tmp_path: Path) -> None:
