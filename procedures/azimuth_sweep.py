@@ -13,10 +13,8 @@ from typing import Any
 
 from pydantic import Field
 
-from bench.run.plan import Plan
 from bench.run.procedure import Procedure, RunContext
 from procedures.common import (
-    Planner,
     SolverParameters,
     compare_methods,
     paired_samples,
@@ -29,20 +27,13 @@ class AzimuthSweep(Procedure):
     name = "azimuth-sweep"
     version = "1.0"
     summary = "the paper's 6°/s sweep with a magnet moved between revolutions"
+    planned = True
 
     class Parameters(SolverParameters):
         rate_deg_s: float = Field(6.0, ge=0.1, le=60.0,
                                   description="outer-axis rate during a revolution, deg/s")
         magnet_positions: int = Field(3, ge=1, le=12,
                                       description="revolutions, one per magnet position")
-
-    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
-        p = Planner()
-        p.prepare(0.0)
-        n = params["magnet_positions"]
-        for i in range(n):
-            p.revolution(f"rev {i + 1}", params["rate_deg_s"])
-        return p.plan(params["methods"], params["iterations"], n / (n + 1))
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = params["methods"]

@@ -12,11 +12,10 @@ from pydantic import Field
 from bench.calibration import calibrate
 from bench.errors import UserInputError
 from bench.ports import Axis
-from bench.reference.angles import wrap180
 from bench.reference.samples import SampleSet
 from bench.reference.survey import heading_vs_encoder_rms  # in the core: reports compute it too
 from bench.run.operator import OperatorAbort
-from bench.run.plan import Plan, PlannedSolve, PlannedStep, move_time
+from bench.run.plan import PlannedSolve
 from bench.run.procedure import SEED_MAX, Parameters, RunContext, choice_list
 
 ALL_METHODS = ("pso", "so", "iso", "lm", "auto")
@@ -82,43 +81,6 @@ def revolution_step(segment: str, rate_deg_s: float) -> str:
     return f"{segment}: one revolution at {rate_deg_s:g}°/s"
 
 
-class Planner:
-    """A procedure's plan, built with the same step names as its run (``bench.run.plan``);
-    it follows the table's angles so each move is planned from where the last ended."""
-
-    def __init__(self) -> None:
-        self.steps: list[PlannedStep] = []
-        self.inner = self.outer = 0.0  # homed
-
-    def add(self, name: str, seconds: float) -> None:
-        self.steps.append(PlannedStep(name, float(seconds)))
-
-    def prepare(self, inner_deg: float) -> None:
-        """``prepare_table``: enabling takes no time; homing is not planned."""
-        self.add("enable the turntable", 0.0)
-        self.tilt(inner_deg)
-
-    def tilt(self, inner_deg: float) -> None:
-        self.add(tilt_step(inner_deg), move_time(inner_deg - self.inner, *INNER_POSITIONING))
-        self.inner = inner_deg
-
-    def outer_to(self, name: str, angle_deg: float) -> None:
-        delta = float(wrap180(angle_deg - self.outer))  # the shortest way
-        self.add(name, move_time(delta, *OUTER_POSITIONING))
-        self.outer = angle_deg % 360.0
-
-    def revolution(self, segment: str, rate_deg_s: float) -> None:
-        self.outer_to(to_start_step(segment), 0.0)
-        self.add(revolution_step(segment, rate_deg_s), move_time(360.0, rate_deg_s,
-                                                                 OUTER_ACCEL))
-
-    def plan(self, methods: Sequence[str] = (), iterations: int = 0,
-             acquisition_fraction: float = 1.0) -> Plan:
-        return Plan(tuple(self.steps), tuple(
-            PlannedSolve(m, iterations if m in POPULATION_METHODS else None)
-            for m in methods), acquisition_fraction)
-
-
 def revolution(ctx: RunContext, segment: str, rate_deg_s: float,
                fraction: float | None = None) -> str:
     """One full turn of the outer axis at ``rate_deg_s``, recorded as ``segment``.
@@ -152,7 +114,8 @@ def compare_methods(ctx: RunContext, samples: SampleSet, methods: Sequence[str],
     Each method's iterations go out as progress records; a stop (STOP ALL) ends the
     comparison at the next one instead of after the last method.
     """
-    ctx.acquisition.pause()  # nothing to measure while solving
+    ctx.solving([PlannedSolve(m, iterations if m in POPULATION_METHODS else None)
+                 for m in methods])
     ref = ctx.reference
     summary: dict[str, Any] = {}
     n = max(len(methods), 1)

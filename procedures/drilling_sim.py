@@ -10,9 +10,8 @@ from typing import Any
 from pydantic import Field
 
 from bench.ports import Axis
-from bench.run.plan import Plan
 from bench.run.procedure import Procedure, RunContext
-from procedures.common import Planner, SolverParameters, compare_methods, prepare_table
+from procedures.common import SolverParameters, compare_methods, prepare_table
 
 SPIN_ACCEL = 600.0  # deg/s²: 20 rad/s in about 2 s
 
@@ -21,22 +20,13 @@ class DrillingSim(Procedure):
     name = "drilling-sim"
     version = "1.0"
     summary = "the paper's drilling run: 20 rad/s spin, 20 Hz, 60 s, magnet on the collar"
+    planned = True
 
     class Parameters(SolverParameters):
         spin_rad_s: float = Field(20.0, ge=0.1, le=20.9,
                                   description="spin rate of the outer axis, rad/s")
         duration_s: float = Field(60.0, ge=1.0, le=3600.0,
                                   description="recording time at rate, s")
-
-    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
-        p = Planner()
-        p.prepare(0.0)
-        spin = math.degrees(params["spin_rad_s"]) / SPIN_ACCEL
-        p.add(f"spin up to {params['spin_rad_s']:g} rad/s", spin)
-        wanted = int(round(params["duration_s"] * rate_hz))
-        p.add(f"record {params['duration_s']:g} s at rate", wanted / rate_hz)
-        p.add("spin down", spin)
-        return p.plan(params["methods"], params["iterations"], 0.85)
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = params["methods"]

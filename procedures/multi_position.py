@@ -15,11 +15,9 @@ from bench.reference.coverage import (  # in the core: reports use it
     SECTIONS,
     field_direction_coverage,
 )
-from bench.run.plan import Plan
 from bench.run.procedure import FITTED_SEGMENTS, Procedure, RunContext, number_list
 from procedures.common import (
     Methods,
-    Planner,
     SolverParameters,
     compare_methods,
     prepare_table,
@@ -36,6 +34,7 @@ class MultiPosition(Procedure):
     name = "multi-position"
     version = "1.0"
     summary = "full-attitude calibration: tilts × azimuth revolutions × roll re-clamps"
+    planned = True
 
     class Parameters(SolverParameters):
         tilts_deg: number_list(-180, 180) = Field(  # type: ignore[valid-type]
@@ -65,21 +64,6 @@ class MultiPosition(Procedure):
             plan += [(roll, tilt) for tilt in params["reclamp_tilts_deg"]]
         return plan
 
-    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
-        attitudes = self._attitudes(params)
-        p = Planner()
-        p.prepare(attitudes[0][1] if attitudes else 0.0)
-        roll_now = 0.0
-        for roll, tilt in attitudes:
-            if roll != roll_now:
-                p.tilt(0.0)
-                roll_now = roll
-            p.tilt(tilt)
-            p.revolution(f"roll {roll:g} tilt {tilt:g}", params["rate_deg_s"])
-        p.tilt(0.0)
-        return p.plan(self._methods(params), params["iterations"],
-                      len(attitudes) / (len(attitudes) + 1))
-
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         methods = self._methods(params)
         plan = self._attitudes(params)
@@ -103,7 +87,7 @@ class MultiPosition(Procedure):
         coverage = field_direction_coverage(samples)
         planar = rotation_axis(samples.m, samples.g) is not None
         ctx.log(f"coverage: the field visited {100 * coverage:.0f} % of {SECTIONS} sphere "
-                f"sections ({len(samples)} samples)",
+                f"sections ({len(samples)} samples)", len(plan) / (len(plan) + 1),
                 data={FITTED_SEGMENTS: list(segments), "coverage": coverage})
         if coverage < params["min_coverage"] or planar:
             raise CoverageError(

@@ -11,27 +11,21 @@ import numpy as np
 from pydantic import Field
 
 from bench.run import procedure
-from bench.run.plan import Plan
 from bench.run.procedure import Procedure, RunContext
-from procedures.common import Planner, prepare_table
+from procedures.common import prepare_table
 
 
 class NoiseCheck(Procedure):
     name = "noise-check"
     version = "1.0"
     summary = "the sensor's reading noise with the table at rest, per axis, against a limit"
+    planned = True
 
     class Parameters(procedure.Parameters):
         samples: int = Field(100, ge=10, le=100_000, description="samples recorded at rest")
         limit_uT: float = Field(0.2, ge=0.001, le=100.0,
                                 description="largest allowed standard deviation per "
                                             "magnetometer axis, µT")
-
-    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
-        p = Planner()
-        p.prepare(0.0)
-        p.add(f"record {params['samples']} samples at rest", params["samples"] / rate_hz)
-        return p.plan()
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         prepare_table(ctx, inner_deg=0.0)

@@ -24,7 +24,6 @@ from bench.outcomes import Verdict, overall
 from bench.ports import DeviceError, ToolBlock, ToolMemory
 from bench.reference.stations import CHECKS, station_errors, station_name
 from bench.run import procedure
-from bench.run.plan import Plan
 from bench.run.procedure import (
     AppliedCalibration,
     CalibrationSource,
@@ -33,7 +32,7 @@ from bench.run.procedure import (
     RunLookup,
     number_list,
 )
-from procedures.common import Planner, move_outer, prepare_table, set_tilt
+from procedures.common import move_outer, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")
 CALIBRATION_PATTERN = r"^(|none|[0-9]{1,18}|R-[0-9]{8}-[0-9]{4,})$"
@@ -48,6 +47,7 @@ class Verification(Procedure):
     name = "verification"
     version = "1.0"
     summary = "stations at known attitudes checked against the encoders and the reference"
+    planned = True
 
     class Parameters(procedure.Parameters):
         calibration: str = Field(
@@ -71,18 +71,6 @@ class Verification(Procedure):
         elif params["calibration"] != AS_FOUND:
             lookup.find_calibration(sensor=lookup.sensor_serial,
                                     run=params["calibration"] or None)
-
-    def plan(self, params: dict[str, Any], rate_hz: float) -> Plan:
-        p = Planner()
-        p.prepare(params["tilts_deg"][0])
-        n = params["samples_per_station"]
-        for tilt, azimuth in itertools.product(params["tilts_deg"], params["azimuths_deg"]):
-            name = station_name(tilt, azimuth)
-            p.tilt(tilt)
-            p.outer_to(f"station {name}: outer to {azimuth:g}°", azimuth)
-            p.add(f"station {name}: record {n} samples", n / rate_hz)
-        p.tilt(0.0)
-        return p.plan()
 
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:
         if params["source"] != TOOL:

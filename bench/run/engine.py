@@ -58,6 +58,7 @@ from bench.run.calibrations import (
     find_load_run,
 )
 from bench.run.operator import Operator, OperatorAbort
+from bench.run.plan import PlannedSolve
 from bench.run.procedure import Procedure
 from bench.run.store_subscriber import StoreSubscriber
 from bench.store import RunRef, Store
@@ -277,6 +278,10 @@ class EngineContext:
             yield
         finally:
             self.acquisition.set_segment(None)
+
+    def solving(self, solves: Sequence[PlannedSolve]) -> None:
+        """See ``bench.run.procedure.RunContext.solving``."""
+        self.acquisition.pause()
 
     def samples(self, segments: Sequence[str] | None = None) -> SampleSet:
         """The run's samples (all, or of the given segments), every one handed on first."""

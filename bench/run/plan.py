@@ -1,5 +1,6 @@
 """A run's plan: the acquisition steps a procedure will take, each with its duration, and
-the methods it will solve with, from its parameters alone (``Procedure.plan``).
+the methods it will solve with, from its parameters alone (``Procedure.plan``: the
+procedure's own ``run()`` on a dry run, ``bench.run.dry_run``).
 
 The engine publishes it once at the start (``records.RunPlanned``), so a progress display
 gives the time left from what the run still has to do rather than from how long it took

@@ -18,12 +18,14 @@ from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol, TypeVar, g
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from bench.errors import UserInputError
+from bench.run import dry_run
 from bench.run.calibrations import (
     CALIBRATION_PROCEDURE,
     AppliedCalibration,
     Calibration,
     CalibrationSource,
 )
+from bench.run.plan import Plan, PlannedSolve
 from bench.validation import did_you_mean, first_error
 
 if TYPE_CHECKING:
@@ -36,7 +38,6 @@ if TYPE_CHECKING:
     from bench.geomag import ReferenceField
     from bench.ports import Sample, ToolMemory, Turntable
     from bench.reference.samples import SampleSet
-    from bench.run.plan import Plan
 
 T = TypeVar("T")
 # the key of a log line's data that the certificate reads back: the segments a calibration
@@ -107,6 +108,12 @@ class RunContext(RunLookup, Protocol):
         """Samples that arrive inside the block are labelled ``segment``."""
         ...
 
+    def solving(self, solves: Sequence[PlannedSolve]) -> None:
+        """The acquisition is over and the run solves next, with these methods: the engine
+        pauses the sensor stream (nothing to measure while solving); a dry run's plan
+        ends here (``bench.run.dry_run``)."""
+        ...
+
     def samples(self, segments: Sequence[str] | None = None) -> SampleSet: ...
 
     def sample_records(self, segments: Sequence[str] | None = None) -> list[Sample]: ...
@@ -165,6 +172,9 @@ class Procedure(ABC):
     version: ClassVar[str]
     summary: ClassVar[str]
     Parameters: ClassVar[type[Parameters]] = NoParameters
+    # its ``run()`` can be dry-run for its plan (``plan``): it moves, records and solves
+    # only through ``ctx`` and goes on with what a dry run reads back (``bench.run.dry_run``)
+    planned: ClassVar[bool] = False
 
     def resolve(self, overrides: Sequence[str]) -> dict[str, Any]:
         """Defaults overridden by ``key=value`` strings, all checked: a UserInputError
@@ -215,9 +225,10 @@ class Procedure(ABC):
 
     def plan(self, params: dict[str, Any], rate_hz: float) -> Plan | None:
         """The steps this run will take with their durations, and its methods, from the
-        parameters and the sensor's rate (``bench.run.plan``); None: no plan (the time left
-        is then scaled from the time elapsed)."""
-        return None
+        parameters and the sensor's rate (``bench.run.plan``): its own ``run()`` on a dry
+        run (``bench.run.dry_run``) if ``planned``; None: no plan (the time left is then
+        scaled from the time elapsed)."""
+        return dry_run.plan_of(self.run, params, rate_hz) if self.planned else None
 
     @abstractmethod
     def run(self, ctx: RunContext, params: dict[str, Any]) -> None:

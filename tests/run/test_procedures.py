@@ -22,7 +22,8 @@ from bench.calibration.params import apply
 from bench.errors import DeviceUnavailable
 from bench.reference import survey
 from bench.run.calibrations import CalibrationSource, applied_calibration
-from procedures.common import OUTER_ACCEL, move_time
+from bench.run.plan import move_time
+from procedures.common import OUTER_ACCEL
 
 FAST = "rate_deg_s=30"  # a 12.5 s revolution instead of the paper's 60 s
 
