@@ -6,11 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from bench.integrity.keys import KeyStore
-from bench.integrity.verification import verify_run
-from bench.store import Store
-from tests.app.test_console import (
+from helpers.console_pilot import (
     WHOLE_SWEEP,
     answer,
     dialog_open,
@@ -20,6 +16,10 @@ from tests.app.test_console import (
     start_sweep,
     wait_for,
 )
+
+from bench.integrity.keys import KeyStore
+from bench.integrity.verification import verify_run
+from bench.store import Store
 
 
 @pytest.mark.slow

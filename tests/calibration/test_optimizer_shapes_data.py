@@ -8,17 +8,14 @@ so the two sweeps run side by side.
 from __future__ import annotations
 
 import pytest
+from helpers.optimizer_shapes import OPTIMISERS, SENSORS, scores
 
-from sim_drivers.coupled import ONE_AXIS, SHAPES, score
-
-SENSORS = 30
-OPTIMISERS = ("pso", "so", "iso")
+from sim_drivers.coupled import ONE_AXIS, score
 
 
 @pytest.fixture(scope="module")
 def scores_data():
-    return [score(shape, s, m, "data") for shape in SHAPES for m in OPTIMISERS
-            for s in range(SENSORS)]
+    return scores("data")
 
 
 @pytest.mark.slow

@@ -5,17 +5,12 @@ but never silently — 30 coupled sensors × 4 shapes × pso, so, iso at 20 × 6
 from __future__ import annotations
 
 import pytest
-
-from sim_drivers.coupled import SHAPES, score
-
-SENSORS = 30
-OPTIMISERS = ("pso", "so", "iso")
+from helpers.optimizer_shapes import scores
 
 
 @pytest.fixture(scope="module")
 def scores_paper():
-    return [score(shape, s, m, "paper") for shape in SHAPES for m in OPTIMISERS
-            for s in range(SENSORS)]
+    return scores("paper")
 
 
 @pytest.mark.slow

@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers.chain_tamper import recompute_chain, tamper
+from helpers.lab_runs import lab_runs, write_config
+from helpers.store_content import new_run
 from pypdf import PdfReader
 
 from bench.app import cli
@@ -25,8 +28,6 @@ from bench.errors import UserInputError
 from bench.integrity.keys import KeyStore
 from bench.store import Store
 from reports.pdf_signature import sign_pdf
-from tests.certification.test_certificate import lab_runs, write_config
-from tests.integrity.test_chain import recompute_chain, tamper
 
 CA_PW, BENCH_PW, ADA_PW, TESTER_PW = "ca-secret", "bench-secret", "ada-secret", "t-secret"
 ADA = "Dr Ada Lane"
@@ -366,8 +367,6 @@ def test_an_unreachable_timestamp_server_approves_nothing(lab: dict[str, Any], t
 
 def test_an_action_happens_to_a_certificate_once_even_between_processes(tmp_path: Path
                                                                         ) -> None:
-    from tests.store.test_store import new_run
-
     with Store.open(tmp_path / "s.sqlite") as store:
         ref = new_run(store)
         store.add_certificate("TCL-2026-0001", ref, {"number": "TCL-2026-0001"}, {})

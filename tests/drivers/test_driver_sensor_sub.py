@@ -19,10 +19,10 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
+from helpers.sensor_subs import REF, ConstantRate
 from pty_device import FakeDevice
 
 from bench.clock import LockstepClock
-from bench.geomag import ReferenceField
 from bench.ports import Sample, SensorIdentity
 from drivers import sensor_frames as sf
 from drivers.sensor_gate import FrameGate
@@ -35,42 +35,8 @@ from drivers.sensor_sub import (
 )
 from sim_drivers import sensor_protocol as sp
 from sim_drivers.sensor_physics import SensorPhysics
-from sim_drivers.sensor_sub import SensorSubSimulator
 
-REF = ReferenceField(total_uT=52.84, dip_deg=53.83, declination_deg=-5.44, source="test")
 DEADLINE_S = 60.0  # simulated seconds (the scripted line: wall); only a hang reaches it
-
-
-class ConstantRate:
-    """A fake turntable: 6°/s about the outer axis, inner fixed (a pure function of time)."""
-
-    def __init__(self, rate_deg_s: float = 6.0, inner_deg: float = 30.0) -> None:
-        self.rate_deg_s, self.inner_deg = rate_deg_s, inner_deg
-
-    def angles_at(self, sim_t: float) -> tuple[float, float]:
-        return (self.rate_deg_s * sim_t) % 360.0, self.inner_deg
-
-
-@pytest.fixture
-def make_sub() -> Iterator[Callable[..., tuple[SensorSubSimulator, SensorSub]]]:
-    """Simulated subs and their drivers on one lock-step clock (``sim.clock``)."""
-    clock = LockstepClock()
-    made: list[tuple[SensorSubSimulator, SensorSub]] = []
-
-    def make(rate_hz: int = 20, seed: int = 0, driver: dict | None = None,
-             **kwargs: object) -> tuple[SensorSubSimulator, SensorSub]:
-        sim = SensorSubSimulator(clock, ConstantRate(),
-                                 SensorPhysics(reference=REF, seed=seed), rate_hz=rate_hz,
-                                 seed=seed, **kwargs)
-        sub = SensorSub(sim.start(), clock=clock, **(driver or {}))
-        made.append((sim, sub))
-        return sim, sub
-
-    with clock.actor():
-        yield make
-        for sim, sub in made:
-            sub.close()
-            sim.stop()
 
 
 @pytest.fixture

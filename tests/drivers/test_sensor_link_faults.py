@@ -16,13 +16,14 @@ at the same instants in every run; the million-frame fuzz is marked ``slow``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from conftest import run, when_recorded
+from helpers.sensor_subs import REF, ConstantRate
 from pty_device import FakeDevice
 
 from bench.acquisition.loop import Acquisition
@@ -30,7 +31,6 @@ from bench.acquisition.pairing import sub_clock_fit
 from bench.app.bench_factory import open_bench
 from bench.clock import LockstepClock
 from bench.config import BenchConfig, StoreConfig
-from bench.geomag import ReferenceField
 from bench.ports import Axis, Sample
 from bench.reference.angles import wrap180
 from bench.store import Store
@@ -38,38 +38,15 @@ from drivers import sensor_frames as sf
 from drivers.sensor_gate import LIMITS, FrameGate
 from drivers.sensor_sub import LinkIntake, LinkStats, SensorSub
 from sim_drivers.sensor_physics import SensorPhysics
-from sim_drivers.sensor_sub import SensorSubSimulator
 
-REF = ReferenceField(total_uT=52.84, dip_deg=53.83, declination_deg=-5.44, source="test")
 DEADLINE_S = 120.0  # simulated seconds: only a hang reaches it
 PERIOD_US = 50_000  # 20 Hz
 
 
-class ConstantRate:
-    """A fake turntable: 6°/s about the outer axis, inner fixed (a pure function of time)."""
-
-    def angles_at(self, sim_t: float) -> tuple[float, float]:
-        return (6.0 * sim_t) % 360.0, 30.0
-
-
 @pytest.fixture
-def make_sub() -> Iterator[Callable[..., tuple[SensorSubSimulator, SensorSub]]]:
-    """Simulated subs and their drivers on one lock-step clock."""
-    clock = LockstepClock()
-    made: list[tuple[SensorSubSimulator, SensorSub]] = []
-
-    def make(seed: int = 0, **kwargs: object) -> tuple[SensorSubSimulator, SensorSub]:
-        sim = SensorSubSimulator(clock, ConstantRate(),
-                                 SensorPhysics(reference=REF, seed=seed), seed=seed, **kwargs)
-        sub = SensorSub(sim.start(), retries=8, clock=clock)
-        made.append((sim, sub))
-        return sim, sub
-
-    with clock.actor():
-        yield make
-        for sim, sub in made:
-            sub.close()
-            sim.stop()
+def sub_driver() -> dict[str, Any]:
+    """Every sub of these tests retries as a line with forged frames needs."""
+    return {"retries": 8}
 
 
 def twin(seed: int, true_us: np.ndarray) -> list[tuple]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import datetime as dt
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -21,19 +20,18 @@ from cryptography import x509
 from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
+from helpers.chain_tamper import recompute_chain, tamper
+from helpers.store_content import made_result, new_run, rows_of, write
 
 from bench.integrity.chain import (
-    GENESIS,
     ChainStatus,
     content_digest,
-    record_digest,
     seal_message,
 )
 from bench.integrity.keys import KeySigner, KeyStore
 from bench.integrity.verification import verify_run
 from bench.outcomes import Measurement
 from bench.store import RunRef, Store
-from tests.store.test_store import made_result, new_run, rows_of, write
 
 REPO = Path(__file__).resolve().parents[2]
 CA_PW, BENCH_PW = "ca-secret", "bench-secret"
@@ -69,33 +67,6 @@ def sealed_run(store: Store, keys: KeyStore) -> RunRef:
                                            "st 1"))
     store.finish_run(ref, "finished", "completed", "pass", keys.bench_signer(BENCH_PW))
     return ref
-
-
-def tamper(path: Path, *statements: str) -> None:
-    """What a forger with any SQLite client does: drop the triggers, change, put them back."""
-    with sqlite3.connect(path) as conn:
-        triggers = conn.execute("SELECT name, sql FROM sqlite_master WHERE type = 'trigger'"
-                                ).fetchall()
-        for name, _ in triggers:
-            conn.execute(f"DROP TRIGGER {name}")
-        for statement in statements:
-            conn.execute(statement)
-        for _, sql in triggers:
-            conn.execute(sql)
-
-
-def recompute_chain(path: Path, run_id: int) -> None:
-    """The forger's next step: every digest recomputed from the edited rows."""
-    with Store.open(path) as store:
-        records = store.chain_records(run_id)
-        contents = [store.chained_content(run_id, r.covers) for r in records]
-    previous, updates = GENESIS, []
-    for r, content in zip(records, contents, strict=True):
-        digest = record_digest(previous, r.n, content)
-        updates.append(f"UPDATE chain SET content_sha256 = '{content}', digest = '{digest}' "
-                       f"WHERE run_id = {run_id} AND n = {r.n}")
-        previous = digest
-    tamper(path, *updates)
 
 
 def check(path: Path, run: RunRef, keys: KeyStore | None) -> ChainStatus:

@@ -14,6 +14,7 @@ import re
 import struct
 
 import pytest
+from helpers.certificates import make_certificate
 
 from reports.coefficients import (
     BYTE_ORDER,
@@ -22,7 +23,6 @@ from reports.coefficients import (
     coefficients_csv,
     coefficients_json,
 )
-from tests.reports.test_dcc import make_certificate
 
 NINE_DIGITS = re.compile(r"-?\d\.\d{8}e[+-]\d\d")  # exactly 9 significant digits
 REL = 5e-9 * (1 + 1e-6)  # half a unit in the 9th digit, relative

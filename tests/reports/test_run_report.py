@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from conftest import run
+from helpers.lab_runs import SHORT_CALIBRATION
 from PIL import Image
 
 from bench.app import cli
@@ -30,7 +31,6 @@ from bench.reference.samples import SampleSet
 from bench.store import Store
 from reports import plots
 from reports.html_report import completed_segments, render_run_report
-from tests.certification.test_certificate import SHORT_CALIBRATION
 
 SWEEP_FIGURES = {"circle", "field", "heading", "convergence", "coverage"}
 MP_FIGURES = {"field", "coverage"}

@@ -11,11 +11,11 @@ from collections.abc import Callable
 from typing import Any
 
 from conftest import when_recorded
+from helpers.table_at_rest import AtTheEnd
 
 from bench.app.bench_factory import BenchHandles, sim_operator
 from bench.app.runner import execute_on
 from bench.ports import Axis
-from bench.run import records as rec
 from bench.run.engine import RunSummary
 from bench.run.procedure import Procedure, RunContext
 from bench.store import Store
@@ -25,24 +25,6 @@ from procedures.common import prepare_table
 # one revolution at 60°/s and 60°/s²: a stop takes a second to bring the table to rest
 SWEEP = ("magnet_positions=1", "methods=lm", "rate_deg_s=60")
 MID_TURN = 40  # samples of "rev 1" (2 s at 20 Hz): the table turns at full rate
-
-
-def sim_moving(bench: BenchHandles) -> bool:
-    snap = bench.sim.motion.snapshot()
-    return any(ax.moving for ax in (snap.outer, snap.inner))
-
-
-class AtTheEnd:
-    """A subscriber that reads the simulated table as the run is recorded ended."""
-
-    def __init__(self, bench: BenchHandles) -> None:
-        self.bench = bench
-        self.ended: rec.RunEnded | None = None
-        self.moving: bool | None = None
-
-    def __call__(self, record: rec.Record) -> None:
-        if isinstance(record, rec.RunEnded):
-            self.ended, self.moving = record, sim_moving(self.bench)
 
 
 def sweep(bench: BenchHandles, store: Store, action: Callable[[threading.Event], object]

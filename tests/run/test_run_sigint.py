@@ -14,13 +14,13 @@ from collections.abc import Callable, Iterator
 
 import pytest
 from conftest import run, when_recorded
+from helpers.table_at_rest import AtTheEnd
 
 from bench.app.bench_factory import BenchHandles
 from bench.app.cli import _raise_terminated
 from bench.errors import Terminated
 from bench.run import records as rec
 from bench.store import Store
-from tests.run.test_run_end import AtTheEnd
 
 SWEEP = ("magnet_positions=1", "methods=lm", "rate_deg_s=6")  # one 60 s revolution
 MID_TURN = 40  # samples of "rev 1": 2 s into the turn, the table at full rate
