@@ -27,7 +27,7 @@ from cpu_check import (  # noqa: F401 (the CPU check's hooks and fixture, regist
     pytest_runtest_setup,
     pytest_terminal_summary,
 )
-from helpers.sensor_subs import make_sub, sub_driver  # noqa: F401 (the drivers' sub fixtures)
+from helpers.sensor_subs import fake, make_sub, sub_driver  # noqa: F401 (the drivers' fixtures)
 
 from bench.app.bench_factory import BenchHandles, open_bench, sim_operator
 from bench.app.runner import execute_on

@@ -15,14 +15,12 @@ time are marked ``realtime``.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 from helpers.sensor_subs import REF, ConstantRate
-from pty_device import FakeDevice
 
-from bench.clock import LockstepClock
 from bench.ports import Sample, SensorIdentity
 from drivers import sensor_frames as sf
 from drivers.sensor_gate import FrameGate
@@ -37,16 +35,6 @@ from sim_drivers import sensor_protocol as sp
 from sim_drivers.sensor_physics import SensorPhysics
 
 DEADLINE_S = 60.0  # simulated seconds (the scripted line: wall); only a hang reaches it
-
-
-@pytest.fixture
-def fake() -> Iterator[FakeDevice]:
-    """A scripted line on a lock-step clock (``fake.clock``; the test's thread an actor)."""
-    clock = LockstepClock()
-    dev = FakeDevice(clock)
-    with clock.actor():
-        yield dev
-    dev.close()
 
 
 def data_frame(seq: int, t_us: int | None = None) -> bytes:

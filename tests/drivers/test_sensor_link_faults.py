@@ -24,12 +24,10 @@ import numpy as np
 import pytest
 from conftest import run, when_recorded
 from helpers.sensor_subs import REF, ConstantRate
-from pty_device import FakeDevice
 
 from bench.acquisition.loop import Acquisition
 from bench.acquisition.pairing import sub_clock_fit
 from bench.app.bench_factory import open_bench
-from bench.clock import LockstepClock
 from bench.config import BenchConfig, StoreConfig
 from bench.ports import Axis, Sample
 from bench.reference.angles import wrap180
@@ -215,15 +213,6 @@ def test_with_dropped_bytes_no_impossible_sample_and_the_intact_frames_all_come(
 
 
 # --- a scripted line: the CRC's high byte A5 dropped -----------------------------------------
-
-@pytest.fixture
-def fake() -> Iterator[FakeDevice]:
-    """A scripted line on a lock-step clock (``fake.clock``; the test's thread an actor)."""
-    clock = LockstepClock()
-    dev = FakeDevice(clock)
-    with clock.actor():
-        yield dev
-    dev.close()
 
 
 def frame_with_crc_high(seq: int, high: int | None) -> bytes:

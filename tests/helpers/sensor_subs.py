@@ -1,5 +1,6 @@
 """Simulated sensor subs, each read by the real driver over its pty, on one lock-step clock:
-the ``make_sub`` fixture of the driver's tests (``tests/conftest.py`` registers it and
+the ``make_sub`` fixture of the driver's tests, and ``fake``, a scripted line where a test
+needs one the simulator will not produce (``tests/conftest.py`` registers them and
 ``sub_driver``; a module that wants other driver arguments for every sub defines its own
 ``sub_driver``)."""
 
@@ -9,6 +10,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from pty_device import FakeDevice
 
 from bench.clock import LockstepClock
 from bench.geomag import ReferenceField
@@ -58,3 +60,13 @@ def make_sub(sub_driver: dict[str, Any]) -> Iterator[MakeSub]:
         for sim, sub in made:
             sub.close()
             sim.stop()
+
+
+@pytest.fixture
+def fake() -> Iterator[FakeDevice]:
+    """A scripted line on a lock-step clock (``fake.clock``; the test's thread an actor)."""
+    clock = LockstepClock()
+    dev = FakeDevice(clock)
+    with clock.actor():
+        yield dev
+    dev.close()
