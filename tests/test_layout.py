@@ -70,3 +70,17 @@ def test_bench_keeps_few_modules_of_its_own_and_none_is_long() -> None:
     long = {str(p.relative_to(REPO)): n for p in (REPO / "bench").rglob("*.py")
             if (n := len(p.read_text().splitlines())) > 700}
     assert long == {}
+
+
+def test_no_test_module_imports_another() -> None:
+    """What several test files share lives in tests/helpers/ (README, *Testing*): importing a
+    test module would run its module-level code and drag its fixtures along."""
+    test_modules = {p.stem for p in (REPO / "tests").rglob("test_*.py")}
+    found = []
+    for path in (REPO / "tests").rglob("*.py"):
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            words = line.split()
+            if len(words) >= 2 and words[0] in ("from", "import") and \
+                    words[1].split(".")[-1] in test_modules:
+                found.append(f"{path.relative_to(REPO)}:{n}: {line.strip()}")
+    assert found == []
