@@ -9,11 +9,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers.console_pilot import make_app, no_bench_outlives_its_test, scenario, wait_for  # noqa: F401
 from textual.widgets import Button, Input
 
 from bench.app import cli
 from bench.app.console.dialogs import ConfirmScreen
-from tests.app.test_console import make_app, no_bench_outlives_its_test, scenario, wait_for  # noqa: F401
 
 SHORT_CALIBRATION = ["--set", "tilts_deg=0,90", "--set", "reclamp_rolls_deg=90", "--set",
                      "reclamp_tilts_deg=45", "--set", "rate_deg_s=120"]

@@ -15,17 +15,17 @@ from typing import Any
 
 import numpy as np
 import pytest
-from helpers.tool_loop import RawTap
-
-from bench.store import Store
-from drivers import sensor_calblock as cb
-from tests.certification.test_approval import (  # noqa: F401 (the module's lab fixture)
+from helpers.approval_lab import (  # noqa: F401 (the module's lab fixture)
     ADA_PW,
     BENCH_PW,
     issue_draft,
     lab,
     magbench,
 )
+from helpers.tool_loop import RawTap
+
+from bench.store import Store
+from drivers import sensor_calblock as cb
 
 pytestmark = pytest.mark.slow  # the module's lab: four lock-step procedure runs
 

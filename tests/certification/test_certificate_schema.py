@@ -10,10 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from bench.certification import model as cm
-from bench.store import Store
-from tests.certification.test_approval import (  # noqa: F401 (the module's lab fixture)
+from helpers.approval_lab import (  # noqa: F401 (the module's lab fixture)
     ADA,
     ADA_PW,
     BENCH_PW,
@@ -22,6 +19,9 @@ from tests.certification.test_approval import (  # noqa: F401 (the module's lab 
     magbench,
     verify,
 )
+
+from bench.certification import model as cm
+from bench.store import Store
 
 pytestmark = pytest.mark.slow  # the module's lab: three lock-step procedure runs
 
