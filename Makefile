@@ -25,7 +25,11 @@ BLAS_ONE := OPENBLAS_NUM_THREADS=$${OPENBLAS_NUM_THREADS:-1} OMP_NUM_THREADS=$${
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+# setup.py builds the compiled kernels (Cython, bench/calibration/_kernels.pxi): an edit to
+# them reinstalls, which rebuilds them in place.
+KERNELS := setup.py bench/calibration/_kernels.pxi $(wildcard bench/calibration/_kernels_*.pyx)
+
+$(STAMP): pyproject.toml $(KERNELS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'

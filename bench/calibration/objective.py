@@ -12,6 +12,9 @@ magnitude term (‖B‖² − F² ≈ 2F·δ‖B‖), N·rms makes it comparable
 Both terms are evaluated for a whole population at once: ‖K(m − b)‖² is a quadric in m,
 so it is one product of the N×10 monomial matrix of m with the population's 10 quadric
 coefficients, taken a cache-sized block of samples at a time.
+
+A call runs the compiled kernel (``kernels.py``) where it is built; ``reference`` is the
+numpy evaluation it is tested against (equal to rounding: only the sums' order differs).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bench.calibration.chunks import CHUNK, spans
+from bench.calibration.kernels import kernels
 from bench.calibration.numerics import stacked_r
 from bench.calibration.params import unpack
 
@@ -81,6 +85,21 @@ class PaperObjective:
         pop = np.asarray(population, float)
         if pop.ndim == 1:
             pop = pop[None, :]
+        kern = kernels()
+        if kern is None:
+            return self.reference(pop)
+        self.evaluations += len(pop)
+        f = np.empty(len(pop))
+        kern.paper_objective(np.ascontiguousarray(pop), self._phi_t, self.weights,
+                             self._penalty_root, self._psi_mean, self.dot_ref,
+                             self.field_uT**2, self._penalty_scale if self.penalty_weight
+                             else 0.0, self._workspace(len(pop)).coef, f)
+        return f
+
+    def reference(self, population: ArrayLike) -> Array:
+        """The objective in numpy: what ``__call__`` computes where no kernel is built,
+        and what the kernel is tested against."""
+        pop = np.atleast_2d(np.asarray(population, float))
         self.evaluations += len(pop)
         ws = self._workspace(len(pop))
         K = pop[:, :9].reshape(-1, 3, 3)

@@ -61,6 +61,7 @@ from scipy import linalg
 from bench.calibration.bounds import HIT_FRACTION, K_MARGIN, ShiftedObjective, search_box
 from bench.calibration.chunks import CHUNK, spans
 from bench.calibration.ellipsoid import EllipsoidFitError, fit_ellipsoid
+from bench.calibration.kernels import kernels
 from bench.calibration.objective import _QUADRIC_INDEX, PaperObjective
 from bench.calibration.optimizers import ISOOptions
 from bench.calibration.params import PARAM_NAMES, paper_bounds
@@ -173,7 +174,8 @@ class PolarObjective:
     are a fixed linear map of (P², P²β, βᵀP²β, 1), then summed over the samples by
     ``PaperObjective.absolute_sum``.  The penalty takes vec A and Aβ against
     ``PaperObjective``'s moment matrices.  Equal to
-    ``PaperObjective`` of ``to_model(z)`` on the raw readings (a test checks it).
+    ``PaperObjective`` of ``to_model(z)`` on the raw readings (a test checks it).  A call
+    runs the compiled kernel where it is built (``kernels.py``), ``reference`` in numpy.
     """
 
     def __init__(self, objective: PaperObjective) -> None:
@@ -197,12 +199,32 @@ class PolarObjective:
         z = np.asarray(population, float)
         if z.ndim == 1:
             z = z[None, :]
+        kern = kernels()
+        if kern is None:
+            return self.reference(z)
         n = len(z)
         self.evaluations += n
+        ws = self._workspace(n)
+        o, total = self.objective, np.empty(n)
+        kern.polar_objective(np.ascontiguousarray(z), o._phi_t, o.weights, self._penalty,
+                             o.dot_ref, o.field_uT**2, self._penalty_scale, ws.coef, ws.rms,
+                             total)
+        return total
+
+    def _workspace(self, n: int) -> _PolarWorkspace:
         ws = self._workspaces.get(n)
         if ws is None:
             ws = self._workspaces[n] = _PolarWorkspace(n)
             ws.e_offset[:] = self._penalty_offset
+        return ws
+
+    def reference(self, population: Array) -> Array:
+        """The numpy evaluation: ``__call__`` where no kernel is built, and what the
+        kernel is tested against."""
+        z = np.atleast_2d(np.asarray(population, float))
+        n = len(z)
+        self.evaluations += n
+        ws = self._workspace(n)
         A, P = polar_parts(z, ws)
         beta = z[:, 9:]
         # Every step writes into ``ws``: at 20 members an evaluation is a few dozen calls

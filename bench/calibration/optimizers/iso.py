@@ -52,10 +52,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
 
+from bench.calibration.kernels import kernels
 from bench.calibration.optimizers.base import (
     Array,
     IterationCallback,
@@ -193,14 +196,53 @@ def _practice(r: Array, t: Array, lb: Array, ub: Array, local: Array) -> dict[st
 def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int = 20,
         iterations: int = 600, seed: int | None = None,
         options: ISOOptions = ISOOptions(), callback: IterationCallback | None = None,
-        every: int = 10) -> OptimizerResult:
+        every: int = 10, reference: bool = False) -> OptimizerResult:
+    """ISO from seeded draws.  The iterations run in the compiled kernel where it is
+    built (``kernels.py``); ``reference`` (or no kernel): in numpy, the loop the kernel is
+    tested against (the same draws, equal to rounding: only its short sums' order differs)."""
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     n = population
-    span = ub - lb
-    inv_span = 1.0 / span
     x, fx, evaluations = tent_opposition_init(objective, lb, ub, n, rng, options)
     draws = _draw(rng, iterations, n, lb, ub, options)
+    kern = None if reference else kernels()
+    loop = _numpy_loop if kern is None else partial(_compiled_loop, kern)
+    history = loop(objective, x, fx, draws, lb, ub, options, callback, every)
+    evaluations += n * iterations
+    best = int(np.argmin(fx))
+    return OptimizerResult("iso", x[best].copy(), float(fx[best]), history, evaluations,
+                           time.perf_counter() - start, seed)
+
+
+def _compiled_loop(kern: ModuleType, objective: PopulationObjective, x: Array, fx: Array,
+                   draws: _Draws, lb: Array, ub: Array, options: ISOOptions,
+                   callback: IterationCallback | None, every: int) -> Array:
+    """The iterations with ``_kernels.ISOStep``: the candidates, then the objective (any
+    callable), then the greedy selection; x and fx are updated in place."""
+    n = len(x)
+    iterations = len(draws.signed_r)
+    history = np.empty(iterations)
+    practice = np.empty_like(x)
+    cap = np.inf if options.intensity_cap is None else options.intensity_cap
+    norm_sq = (1.0 / (ub - lb)) ** 2
+    step = kern.ISOStep(x, fx, practice, tiled(lb, n), tiled(ub, n), norm_sq, history, draws,
+                        cap, options.distance_floor)
+    for k in range(iterations):
+        step.propose(k)
+        step.accept(k, np.ascontiguousarray(objective(practice), dtype=float))
+        if callback is not None and ((k + 1) % every == 0 or k + 1 == iterations):
+            callback(k + 1, iterations)
+    return history
+
+
+def _numpy_loop(objective: PopulationObjective, x: Array, fx: Array, draws: _Draws,
+                lb: Array, ub: Array, options: ISOOptions,
+                callback: IterationCallback | None, every: int) -> Array:
+    """The iterations in numpy (the reference); x and fx are updated in place."""
+    n = len(x)
+    iterations = len(draws.signed_r)
+    span = ub - lb
+    inv_span = 1.0 / span
     cap = np.inf if options.intensity_cap is None else options.intensity_cap
     rows = np.arange(n)
     successor = np.roll(rows, -1)
@@ -254,13 +296,10 @@ def iso(objective: PopulationObjective, lb: Array, ub: Array, *, population: int
         np.less(fc, fx, out=improved)
         np.copyto(x, practice, where=improved[:, None])  # greedy: keep the better of the two
         np.minimum(fx, fc, out=fx)
-        evaluations += n
         history[k] = fx[fx.argmin()]  # = fx.min() (NaN first too), at a fifth of the cost
         if callback is not None and ((k + 1) % every == 0 or k + 1 == iterations):
             callback(k + 1, iterations)
-    best = int(np.argmin(fx))
-    return OptimizerResult("iso", x[best].copy(), float(fx[best]), history, evaluations,
-                           time.perf_counter() - start, seed)
+    return history
 
 
 def _vertical_crossover(cand: Array, draws: _Draws, k: int) -> None:
