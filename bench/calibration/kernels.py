@@ -2,7 +2,8 @@
 
 ``_kernels.pxi`` (Cython) is built at install (``setup.py``) for any CPU and, on x86-64,
 again with AVX2; this picks the AVX2 build where the CPU has it and numpy uses it (numpy's
-own dispatch, so ``NPY_DISABLE_CPU_FEATURES=X86_V3`` selects the portable build too).
+own dispatch, so ``NPY_DISABLE_CPU_FEATURES=X86_V3`` selects the portable build too, as
+``.ci/run`` does for the numerical tests).
 Both builds give bit-identical results.  Where neither is built (a source tree without
 ``make install``), the searches run their numpy reference code, which gives the same
 results to rounding.
@@ -31,4 +32,6 @@ def _has_avx2() -> bool:
         from numpy._core._multiarray_umath import __cpu_features__
     except ImportError:  # pragma: no cover - a numpy that moved it: be safe
         return False
-    return bool(__cpu_features__.get("AVX2"))
+    # numpy 2.4 groups features (X86_V3: AVX2, FMA, …), and NPY_DISABLE_CPU_FEATURES
+    # switches a group off there while its members still read True
+    return bool(__cpu_features__.get("X86_V3", __cpu_features__.get("AVX2")))
