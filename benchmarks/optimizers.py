@@ -42,6 +42,7 @@ from bench.calibration.evaluation import (  # noqa: E402
     parameter_errors,
     plane_heading_error_deg,
 )
+from bench.calibration.kernels import kernels  # noqa: E402
 from bench.calibration.objective import PaperObjective  # noqa: E402
 from bench.calibration.optimizers import OPTIMIZERS  # noqa: E402
 from bench.calibration.params import apply, paper_bounds, unpack  # noqa: E402
@@ -231,12 +232,16 @@ def paper_size_speed(population: int, iterations: int, repeats: int = 7
     search's own wall time (best of ``repeats``), the same search on an objective that
     costs nothing (the optimiser's own loop), one population evaluation, and the
     arithmetic it cannot avoid, measured in the same run: the P × 10 by 10 × 1200 product,
-    abs and sum, and the P × 12 by 12 × 12 penalty product."""
+    abs and sum, and the P × 12 by 12 × 12 penalty product, in numpy (BLAS).  The compiled
+    evaluation (``kernels.py``) does that arithmetic and the rest in one call, so its ratio
+    can fall below 1."""
     data = full_attitude(1200, seed=0)
     g, m, F, dip = data.samples.g, data.samples.m, data.field_uT, data.dip_deg
     arithmetic = _arithmetic(PaperObjective(g, m, F, dip), population, repeats)
+    kern = kernels()
     print(f"\nat the paper's size ({population} × {iterations}, 1200 samples; best of "
-          f"{repeats}): arithmetic of one evaluation {1e6 * arithmetic:.1f} µs")
+          f"{repeats}; kernels: {kern.__name__ if kern else 'none, numpy'}): arithmetic of "
+          f"one evaluation {1e6 * arithmetic:.1f} µs")
     checks, info = [], []
     for method in ("iso", "pso", "so"):
         for search in SEARCHES:

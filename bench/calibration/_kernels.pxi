@@ -88,21 +88,6 @@ cdef int absolute_sum_c(const double* coef, Py_ssize_t P, const double* phi, Py_
     return 0
 
 
-def absolute_sum(const double[:, ::1] coef, const double[:, ::1] phi_t,
-                 const double[::1] weights, double[::1] out):
-    """Σ_k w_k |c·Φ_k| for each row c of ``coef`` into ``out``."""
-    if coef.shape[1] != QUADRIC or phi_t.shape[0] != QUADRIC:
-        raise ValueError("absolute_sum takes 10 quadric coefficients")
-    if weights.shape[0] != phi_t.shape[1] or out.shape[0] != coef.shape[0]:
-        raise ValueError("absolute_sum: shapes do not match")
-    cdef int status
-    with nogil:
-        status = absolute_sum_c(&coef[0, 0], coef.shape[0], &phi_t[0, 0], phi_t.shape[1],
-                                &weights[0], &out[0])
-    if status:
-        raise MemoryError()
-
-
 # --- PaperObjective.__call__ --------------------------------------------------------------
 
 def paper_objective(const double[:, ::1] pop, const double[:, ::1] phi_t,
