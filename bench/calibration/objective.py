@@ -47,7 +47,7 @@ class PaperObjective:
         self.dot_ref = self.field_uT * np.sin(np.radians(dip_deg))
         self.penalty_weight = float(penalty_weight)
         self.n = len(m)
-        w = np.ones(self.n) if weights is None else np.asarray(weights, float)
+        w = np.ones(self.n) if weights is None else np.ascontiguousarray(weights, float)
         self.weights = w
         x, y, z = m.T
         # Monomials of m: the quadric ‖K(m − b)‖² − F² = c·Φ, one row per monomial.
@@ -92,8 +92,8 @@ class PaperObjective:
         f = np.empty(len(pop))
         kern.paper_objective(np.ascontiguousarray(pop), self._phi_t, self.weights,
                              self._penalty_root, self._psi_mean, self.dot_ref,
-                             self.field_uT**2, self._penalty_scale if self.penalty_weight
-                             else 0.0, self._workspace(len(pop)).coef, f)
+                             self.field_uT**2, self._penalty_scale,
+                             self._workspace(len(pop)).coef, f)
         return f
 
     def reference(self, population: ArrayLike) -> Array:

@@ -79,7 +79,7 @@ def data():
 @pytest.mark.parametrize("penalty_weight", [1.0, 0.0])
 def test_the_paper_objective_matches_numpy(n, penalty_weight):
     d = full_attitude(n, seed=n)
-    weights = np.random.default_rng(n).uniform(0.5, 2.0, n)
+    weights = np.random.default_rng(n).uniform(0.5, 2.0, 2 * n)[::2]  # strided, as given
     obj = PaperObjective(d.samples.g, d.samples.m, d.field_uT, d.dip_deg,
                          penalty_weight=penalty_weight, weights=weights)
     lb = np.r_[np.full(9, -1.5), np.full(3, -40.0)]
