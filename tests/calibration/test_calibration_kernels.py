@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from bench.calibration.chunks import CHUNK
-from bench.calibration.kernels import kernels
+from bench.calibration.kernels import _has_avx2, kernels
 from bench.calibration.objective import PaperObjective
 from bench.calibration.optimizers import ISOOptions, iso
 from bench.calibration.optimizers.iso import (
@@ -35,9 +35,9 @@ RTOL = 1e-12  # the reduction order: ~N/8 additions of positive terms, each to Î
 
 
 def builds():
-    """Every build that imports here (the portable one always, AVX2 on x86-64)."""
+    """Every build this CPU runs (the portable one always, AVX2 where it has AVX2)."""
     names = ["portable"]
-    if platform.machine().lower() in ("x86_64", "amd64"):
+    if platform.machine().lower() in ("x86_64", "amd64") and _has_avx2():
         names.append("avx2")
     found = []
     for name in names:
