@@ -44,9 +44,11 @@ test: lint
 	$(PYTEST) $(PARALLEL) -m "not ($(SERIAL))"; status=$$?; \
 	$(PYTEST) -p no:xdist -m "$(SERIAL)" && exit $$status
 
-# The fast tier for contributors: every unmarked test, in parallel (about a minute).
+# The fast tier for contributors: every unmarked test, in parallel (about a minute).  The
+# lab-store tests (marker postgres) are left to `make test`: each worker would start its own
+# PostgreSQL (about 4 s) and a machine without Debian's postgresql would only skip them.
 check: lint
-	$(PYTEST) $(PARALLEL) -m "not ($(SERIAL) or slow)"
+	$(PYTEST) $(PARALLEL) -m "not ($(SERIAL) or slow or postgres)"
 
 # Rewrite the console's SVG snapshots (tests/app/__snapshots__/) after a deliberate change to
 # the screens; look at them before committing.  Serial, so one process writes them.

@@ -4,6 +4,7 @@ the turntable and the sensor sub, the verification tolerances, and the store.
     [station]
     name = "Bench 1"
     laboratory = "Magbench calibration laboratory"
+    code = "B2"                    # the bench's code in the lab store; new runs R-…-B2-NNNN
 
     [location]                     # for the geomagnetic model
     lat_deg = 35.0
@@ -35,6 +36,10 @@ the turntable and the sensor sub, the verification tolerances, and the store.
 
     [store]
     path = "magbench-data/magbench.sqlite"
+
+    [lab]                          # the lab store (PostgreSQL; `magbench sync`, `--station`)
+    url = "postgresql://bench2@lab-db/magbench"   # or MAGBENCH_LAB_URL; never a password
+    timeout_s = 10                 # connecting, and a server that stops answering
 
     [laboratory]                   # on every certificate
     name = "Magbench calibration laboratory"
@@ -85,9 +90,23 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
+# A bench's code in the lab (``[station] code``) and a run uid with or without one:
+# R-YYYYMMDD-NNNN (a bench without a code, or before it had one), R-YYYYMMDD-B2-NNNN.
+STATION_CODE_PATTERN = r"[A-Z0-9]{1,6}"
+RUN_UID_PATTERN = rf"R-[0-9]{{8}}-(?:{STATION_CODE_PATTERN}-)?[0-9]{{4,}}"
+
+
 class Station(_Section):
     name: str = Field("magbench", min_length=1)
     laboratory: str = Field("Magbench calibration laboratory", min_length=1)
+    code: str | None = Field(None, pattern=rf"^{STATION_CODE_PATTERN}$",
+                             description="1 to 6 capital letters or digits, e.g. B2")
+
+
+class LabConfig(_Section):
+    url: str = Field("", description="postgresql://USER@HOST/DB, without a password (a "
+                                     "password file or PGPASSWORD holds it)")
+    timeout_s: Finite = Field(10.0, gt=0, le=300)
 
 
 class Location(_Section):
@@ -169,6 +188,7 @@ class BenchConfig(_Section):
     sensor: SensorConfig = Field(default_factory=SensorConfig)
     tolerances: Tolerances = Field(default_factory=Tolerances)
     store: StoreConfig = Field(default_factory=StoreConfig)
+    lab: LabConfig = Field(default_factory=LabConfig)
     laboratory: Laboratory = Field(default_factory=Laboratory)
     traceability: Traceability = Field(default_factory=Traceability)
     decision: DecisionRule = Field(default_factory=DecisionRule)
@@ -257,9 +277,31 @@ def _validate(c: BenchConfig) -> None:
     if c.reference.source == "survey" and (c.reference.field_uT is None
                                            or c.reference.dip_deg is None):
         raise ValueError("[reference] a survey needs field_uT and dip_deg")
+    problem = lab_url_problem(c.lab.url) if c.lab.url else None
+    if problem:
+        raise ValueError(f"[lab] url: {problem}")
     if c.turntable.transport == "rtu" and not c.turntable.serial_port:
         raise ValueError("[turntable] transport 'rtu' needs serial_port")
     try:
         c.reference_field()  # the reference must resolve (the model covers the date)
     except UserInputError as exc:
         raise ValueError(f"[reference] {exc}") from None
+
+
+def lab_url_problem(url: str) -> str | None:
+    """What is wrong with a lab store URL, or None: a ``postgresql://`` URL without a
+    password (passwords live in a password file or the environment, never in a file that
+    is copied from bench to bench)."""
+    from urllib.parse import parse_qs, urlsplit
+
+    try:
+        parts = urlsplit(url)
+        password = parts.password
+    except ValueError as exc:
+        return f"not a URL ({exc})"
+    if parts.scheme not in ("postgresql", "postgres"):
+        return "must start with postgresql://, e.g. postgresql://bench2@lab-db/magbench"
+    if password is not None or "password" in parse_qs(parts.query):
+        return ("holds a password; remove it and put the password in ~/.pgpass (mode 0600) "
+                "or PGPASSWORD")
+    return None

@@ -20,3 +20,15 @@ class StoreWriteError(UserInputError):
     stopped and recorded failed where the store still could be written.  A UserInputError
     because the user has to act (free space) and every caller already shows those as one
     line; the CLI exits with 1 for it, as for any failed run."""
+
+
+class LabUnreachable(Exception):
+    """The lab store (PostgreSQL) could not be reached or did not answer in time: exit 4,
+    one line; nothing was lost (the bench's journal keeps everything, the next sync
+    resumes)."""
+
+
+class LabConflict(Exception):
+    """The lab store holds a row that differs from the bench's (a copied store, an edited
+    lab row) or a run whose chain or seal does not verify there: the sync stops, exit 1,
+    naming the table and key; nothing is ever overwritten."""

@@ -78,3 +78,42 @@ def when_recorded(segment: str, n: int, action: Callable[[], object]) -> rec.Sub
     (in the acquisition's thread, at a point of the run that lock-step makes exact)."""
     return rec.after_samples(n, action, segment)
 
+
+
+# --- a throwaway PostgreSQL for the lab store (marker postgres; tests/helpers/postgres.py)
+@pytest.fixture(scope="session")
+def pg() -> Iterator[Any]:
+    """One server a test process; skipped without Debian's binaries unless
+    ``MAGBENCH_REQUIRE_PG=1`` (CI), where their absence fails."""
+    import os
+
+    from helpers.postgres import pg_bin, pg_server
+
+    bin_dir = pg_bin()
+    if bin_dir is None:
+        if os.environ.get("MAGBENCH_REQUIRE_PG") == "1":
+            pytest.fail("MAGBENCH_REQUIRE_PG=1 but no PostgreSQL server binaries "
+                        "(/usr/lib/postgresql/*/bin or MAGBENCH_PG_BIN)")
+        pytest.skip("no PostgreSQL server binaries (apt-get install postgresql)")
+    pytest.importorskip("psycopg")
+    with pg_server(bin_dir) as server:
+        yield server
+
+
+@pytest.fixture(scope="session")
+def lab_template(pg: Any) -> str:
+    """A database with the lab schema, the template of each test's lab database."""
+    import psycopg
+
+    from bench.lab.schema import migrate
+
+    with psycopg.connect(pg.url(), autocommit=True) as conn:
+        conn.execute('CREATE DATABASE "lab_template"')
+    migrate(pg.url("lab_template"))
+    return "lab_template"
+
+
+@pytest.fixture
+def lab_url(pg: Any, lab_template: str) -> str:
+    """A fresh lab store (schema migrated) of this test's own."""
+    return pg.new_database(lab_template)

@@ -1,0 +1,213 @@
+"""The lab store's schema, its migrations, and the version check every client makes.
+
+One lab row per journal row: each journal table (``MIRRORED``) is mirrored under its own
+name with the bench's ``store_uid`` in front and the journal's columns after it, keyed
+``(store_uid, id)``, so a run's chain can be recomputed on the lab copy byte for byte.
+Types keep the digests identical: INTEGER → bigint, REAL → double precision, TEXT → text,
+BLOB → bytea; JSON and times stay text (a jsonb round trip reorders keys and reprints
+numbers).  The mirror is generated from the journal's schema as of its version 4 (the
+journal's migrations are frozen, so this is too); a later journal column needs a lab
+migration, and ``check_mirror`` refuses to sync a journal with a column the lab lacks.
+
+Beside the mirror: ``stations`` (a store uid registered to its station code, once),
+``arrivals`` (a run whose push completed and whose chain and seal verified on the lab
+copy: readers see only these) and ``heartbeats`` (each sync's report of the bench).
+
+``migrate`` runs in one transaction under an advisory lock, so two at once do not both
+create the schema; each version applied is a row of ``magbench_schema``.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+from bench.errors import UserInputError
+from bench.lab.connection import connect
+from bench.store.schema import MIGRATIONS as JOURNAL_MIGRATIONS
+
+# the journal's tables a run's push carries, in the order a run is pushed
+MIRRORED = ("runs", "chain", "seals", "samples", "events", "results", "measurements",
+            "audit", "certificates", "certificate_files", "certificate_actions")
+JOURNAL_VERSION = 4  # the journal schema the mirror is of
+ADVISORY_LOCK = 0x4D47424E  # "MGBN": the key of the migration's advisory lock
+
+PG_TYPES = {"INTEGER": "bigint", "REAL": "double precision", "TEXT": "text", "BLOB": "bytea"}
+# a journal column that refers to another table's row (both keyed by store_uid)
+REFERENCES = {"run_id": "runs", "certificate_id": "certificates"}
+# the journal's UNIQUE constraints, per store
+UNIQUE = {"runs": ("uid",), "chain": ("run_id", "n"), "seals": ("run_id",),
+          "certificates": ("number",), "certificate_files": ("certificate_id", "name"),
+          "certificate_actions": ("certificate_id", "action")}
+INDEXED = ("samples", "events", "results", "measurements", "audit")  # by run
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    journal_type: str  # INTEGER, REAL, TEXT, BLOB
+    not_null: bool
+
+    @property
+    def pg_type(self) -> str:
+        return PG_TYPES[self.journal_type]
+
+
+@cache
+def mirror_columns() -> dict[str, tuple[Column, ...]]:
+    """Each mirrored table's journal columns (as of journal v4), in the journal's order."""
+    conn = sqlite3.connect(":memory:")
+    try:
+        for step in JOURNAL_MIGRATIONS[:JOURNAL_VERSION]:
+            for statement in step.statements:
+                conn.execute(statement)
+        return {t: tuple(Column(r[1], r[2].upper(), bool(r[3] or r[5]))
+                         for r in conn.execute(f"PRAGMA table_info({t})"))
+                for t in MIRRORED}
+    finally:
+        conn.close()
+
+
+def _mirror_table(table: str) -> list[str]:
+    cols = mirror_columns()[table]
+    lines = ["store_uid uuid NOT NULL REFERENCES stations(store_uid)"]
+    lines += [f"{quoted(c.name)} {c.pg_type}{' NOT NULL' if c.not_null else ''}"
+              for c in cols]
+    lines.append("PRIMARY KEY (store_uid, id)")
+    lines += [f"UNIQUE (store_uid, {', '.join(u)})" for u in [UNIQUE.get(table)] if u]
+    lines += [f"FOREIGN KEY (store_uid, {c.name}) REFERENCES {REFERENCES[c.name]} "
+              "(store_uid, id)" for c in cols if c.name in REFERENCES]
+    statements = [f"CREATE TABLE {table} (\n    " + ",\n    ".join(lines) + "\n)"]
+    if table in INDEXED:
+        statements.append(f"CREATE INDEX {table}_run ON {table} (store_uid, run_id)")
+    return statements
+
+
+def quoted(column: str) -> str:
+    """A journal column's name in the lab: quoted, as PostgreSQL folds ``K`` to ``k``."""
+    return f'"{column}"'
+
+
+def column_list(columns: str | tuple[Column, ...]) -> str:
+    """``a, K`` (a covered-columns text) or columns, as a quoted SQL list."""
+    names = [c.strip() for c in columns.split(",")] if isinstance(columns, str) else \
+        [c.name for c in columns]
+    return ", ".join(map(quoted, names))
+
+
+@dataclass(frozen=True)
+class LabMigration:
+    version: int
+    description: str
+    statements: tuple[str, ...]
+
+
+def _v1() -> LabMigration:
+    return LabMigration(1, "stations, the journal's tables mirrored, arrivals, heartbeats", (
+        """CREATE TABLE stations (
+            store_uid uuid PRIMARY KEY,
+            code text NOT NULL UNIQUE CHECK (code ~ '^[A-Z0-9]{1,6}$'),
+            name text NOT NULL,
+            hostname text NOT NULL,
+            registered_at timestamptz NOT NULL DEFAULT now(),
+            registered_by text NOT NULL DEFAULT current_user
+        )""",
+        *(s for t in MIRRORED for s in _mirror_table(t)),
+        """CREATE TABLE arrivals (
+            store_uid uuid NOT NULL,
+            run_id bigint NOT NULL,
+            arrived_at timestamptz NOT NULL DEFAULT now(),
+            state text NOT NULL,                -- the chain check on the lab copy
+            records bigint NOT NULL,
+            head text,
+            synced_by text NOT NULL DEFAULT current_user,
+            PRIMARY KEY (store_uid, run_id),
+            FOREIGN KEY (store_uid, run_id) REFERENCES runs (store_uid, id)
+        )""",
+        """CREATE TABLE heartbeats (
+            id bigserial PRIMARY KEY,
+            store_uid uuid NOT NULL REFERENCES stations(store_uid),
+            t timestamptz NOT NULL DEFAULT now(),
+            bench_time text NOT NULL,           -- the bench's clock at the sync, UTC
+            journal_head bigint,                -- the journal's last audit id
+            last_run text,                      -- the newest run's uid
+            pending bigint NOT NULL,            -- ended runs not yet arrived after the sync
+            key_serial text,                    -- the bench key's certificate
+            key_expiry text,
+            software_version text NOT NULL
+        )""",
+        "CREATE INDEX heartbeats_store ON heartbeats (store_uid, t)",
+    ))
+
+
+@cache
+def migrations() -> tuple[LabMigration, ...]:
+    return (_v1(),)
+
+
+def lab_schema_version() -> int:
+    return migrations()[-1].version
+
+
+def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
+    """Create or upgrade the lab schema in one transaction under an advisory lock;
+    returns (version before, version after)."""
+    known = lab_schema_version()
+    with connect(url, timeout_s) as conn:
+        conn.execute("SELECT pg_advisory_xact_lock(%s)", (ADVISORY_LOCK,))
+        conn.execute("""CREATE TABLE IF NOT EXISTS magbench_schema (
+            version integer PRIMARY KEY, description text NOT NULL,
+            applied_at timestamptz NOT NULL DEFAULT now(),
+            applied_by text NOT NULL DEFAULT current_user)""")
+        before = _version(conn)
+        if before > known:
+            raise UserInputError(_too_new(before, known))
+        for step in migrations():
+            if step.version > before:
+                for statement in step.statements:
+                    conn.execute(statement)
+                conn.execute("INSERT INTO magbench_schema (version, description) VALUES "
+                             "(%s, %s)", (step.version, step.description))
+        conn.commit()
+    return before, max(before, known)
+
+
+def _version(conn: Any) -> int:
+    row = conn.execute("SELECT coalesce(max(version), 0) FROM magbench_schema").fetchone()
+    return int(row[0])
+
+
+def _too_new(found: int, known: int) -> str:
+    return (f"the lab store's schema is v{found}, newer than this magbench knows (v{known}); "
+            "install the magbench version the lab runs")
+
+
+def check_version(conn: Any) -> int:
+    """Refuse (one line) a lab store this client cannot read or write: none, older (run
+    ``magbench lab migrate``) or newer (install a newer magbench)."""
+    known = lab_schema_version()
+    row = conn.execute("SELECT to_regclass('magbench_schema')").fetchone()
+    found = _version(conn) if row[0] is not None else 0
+    conn.rollback()  # leave no transaction open for the caller's own
+    if found == 0:
+        raise UserInputError("the lab store has no magbench schema yet; create it with "
+                             "`magbench lab migrate --url URL`")
+    if found < known:
+        raise UserInputError(f"the lab store's schema is v{found}, older than this "
+                             f"magbench's v{known}; upgrade it with `magbench lab migrate`")
+    if found > known:
+        raise UserInputError(_too_new(found, known))
+    return found
+
+
+def check_mirror(journal: sqlite3.Connection | Any) -> None:
+    """Refuse a journal with a column the lab does not mirror: it would not arrive."""
+    for table, cols in mirror_columns().items():
+        have = [r[1] for r in journal.execute(f"PRAGMA table_info({table})")]
+        extra = [c for c in have if c not in {c.name for c in cols}]
+        if extra:
+            raise UserInputError(f"the journal's {table} has column(s) {', '.join(extra)} "
+                                 "that this lab schema does not hold; upgrade magbench and "
+                                 "run `magbench lab migrate`")
