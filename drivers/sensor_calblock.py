@@ -13,6 +13,7 @@ CRC-32 is CRC-32/ISO-HDLC (``zlib.crc32``: reflected 0xEDB88320, init and final 
 from __future__ import annotations
 
 import math
+import re
 import struct
 import zlib
 from dataclasses import dataclass, replace
@@ -76,7 +77,8 @@ class CalBlock:
             raise CalBlockError("a coefficient is not finite")
         flags = (BlockFlag.THERMAL if self.thermal else 0) | \
             (BlockFlag.BINARY32 if self.binary32 else 0)
-        texts = [_ascii(getattr(self, name), size, name) for name, size in TEXT_FIELDS.items()]
+        texts = [_ascii(_block_text(name, getattr(self, name), size), size, name)
+                 for name, size in TEXT_FIELDS.items()]
         body = BODY_LAYOUT.pack(FORMAT_VERSION, int(flags), BLOCK_LEN, *self.values(), *texts)
         return body + CRC_LAYOUT.pack(crc32(body))
 
@@ -122,6 +124,8 @@ def decode(block: bytes) -> CalBlock:
     if not all(math.isfinite(x) for x in v):
         raise CalBlockError("a coefficient is not finite")
     serial, run_uid, certificate = (_text(t) for t in fields[-3:])
+    if _SHORT_RUN.match(run_uid):
+        run_uid = "R-" + run_uid
     thermal = bool(flags & BlockFlag.THERMAL)
     return CalBlock(K=v[:9], b=v[9:12], serial=serial, run_uid=run_uid,  # type: ignore[arg-type]
                     certificate=certificate, t_ref_c=v[12] if thermal else None,
@@ -142,6 +146,18 @@ def _ascii(text: str, size: int, what: str) -> bytes:
     if len(raw) > size:
         raise CalBlockError(f"{what} {text!r} is longer than {size} characters")
     return raw
+
+
+# A run uid with a station code (R-20261222-B2-0001, 18 characters) does not fit the 16 of
+# the block: it is stored without its "R-" (20261222-B2-0001) and read back with it.  A
+# code of 3 to 6 characters still does not fit and is refused when the block is built.
+_SHORT_RUN = re.compile(r"^[0-9]{8}-[A-Z0-9]{1,6}-[0-9]{4,}$")
+
+
+def _block_text(name: str, text: str, size: int) -> str:
+    if name == "run_uid" and len(text) > size and text.startswith("R-"):
+        return text[2:]
+    return text
 
 
 def _text(raw: bytes) -> str:

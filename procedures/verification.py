@@ -19,6 +19,7 @@ import numpy as np
 from pydantic import Field
 
 from bench.calibration.params import apply
+from bench.config import RUN_UID_PATTERN
 from bench.errors import UserInputError
 from bench.outcomes import Verdict, overall
 from bench.ports import DeviceError, ToolBlock, ToolMemory
@@ -36,7 +37,7 @@ from bench.run.procedure import (
 from procedures.common import Planner, move_outer, prepare_table, set_tilt
 
 AS_FOUND = "none"  # measure with no calibration applied (a certificate's "as found")
-CALIBRATION_PATTERN = r"^(|none|[0-9]{1,18}|R-[0-9]{8}-[0-9]{4,})$"
+CALIBRATION_PATTERN = rf"^(|none|[0-9]{{1,18}}|{RUN_UID_PATTERN})$"
 TOOL = "tool"  # source=tool: the sub's own corrected output
 
 

@@ -26,7 +26,7 @@ from bench.app.key_commands import add_bench_key_options, bench_sealer, keys_fol
 from bench.app.runner import EXIT_FAILED, execute_on, seal_line
 from bench.certification.builder import applied_run, refuse_uncertifiable
 from bench.certification.model import Certificate
-from bench.config import load_config
+from bench.config import RUN_UID_PATTERN, load_config
 from bench.errors import UserInputError
 from bench.run.calibrations import CALIBRATION_PROCEDURE, TOOL_LOAD, auto_result
 from bench.run.operator import Operator
@@ -37,7 +37,7 @@ from drivers import sensor_frames as sf
 from drivers import sensor_loader as loader
 from drivers.sensor_sub import SensorSub
 
-_RUN_UID = re.compile(r"^(R-\d{8}-\d{4}|\d+)$")
+_RUN_UID = re.compile(rf"^({RUN_UID_PATTERN}|\d+)$", re.IGNORECASE)
 
 
 def add_parsers(sub: Subparsers) -> None:

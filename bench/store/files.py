@@ -299,6 +299,13 @@ class StoreFile:
                                            _json_or_null(detail)))
         return int(cur.lastrowid)
 
+    def store_uid(self) -> str | None:
+        """The store's uuid4 (made once by the v5 migration; a copy of the file keeps it);
+        None in a read-only store older than v5."""
+        if not self._has_table("store_identity"):
+            return None
+        return str(self._rows("SELECT store_uid FROM store_identity")[0][0])
+
     def audit(self, run: RunKey | None = None) -> list[AuditEntry]:
         """The audit trail, oldest first: all of it, or one run's."""
         run_id = None if run is None else self._ref(run).id

@@ -39,17 +39,25 @@ class Runs(StoreFile):
 
     def create_run(self, procedure: str, version: str, parameters: dict[str, Any],
                    bench_config: dict[str, Any], devices: dict[str, Any],
-                   operator: str, station: str | None = None) -> RunRef:
-        """Record the start of a run (status 'running', this process and host)."""
+                   operator: str, station: str | None = None,
+                   station_code: str | None = None) -> RunRef:
+        """Record the start of a run (status 'running', this process and host).
+
+        Its uid is ``R-YYYYMMDD-NNNN`` (UTC date, counted per day), or with a station code
+        (``station_code``, else ``[station] code`` of ``bench_config``)
+        ``R-YYYYMMDD-B2-NNNN``, counted per day and code."""
+        code = station_code or (bench_config.get("station") or {}).get("code")
         pid, stat = os.getpid(), _proc_stat(os.getpid())
         record = (procedure, str(version), _json(parameters), _json(bench_config),
                   _json(devices), operator, __version__, pid, socket.gethostname(),
                   None if stat is None else stat[1])
         with self._tx() as conn:
             started = _now()
-            prefix = f"R-{started[:10].replace('-', '')}-"
-            last = conn.execute("SELECT uid FROM runs WHERE uid LIKE ? ORDER BY length(uid) "
-                                "DESC, uid DESC LIMIT 1", (prefix + "%",)).fetchone()
+            prefix = f"R-{started[:10].replace('-', '')}-{code + '-' if code else ''}"
+            # the day's uids of this form only: R-…-NNNN and R-…-B2-NNNN count apart
+            last = conn.execute("SELECT uid FROM runs WHERE uid GLOB ? AND substr(uid, ?) "
+                                "NOT GLOB '*[^0-9]*' ORDER BY length(uid) DESC, uid DESC "
+                                "LIMIT 1", (prefix + "[0-9]*", len(prefix) + 1)).fetchone()
             uid = f"{prefix}{int(last[0][len(prefix):]) + 1 if last else 1:04d}"
             cur = conn.execute(
                 "INSERT INTO runs (uid, procedure, procedure_version, parameters, bench_config,"

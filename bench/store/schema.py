@@ -227,7 +227,24 @@ V4 = Migration(4, "tamper evidence: the runs' digest chains and seals; approvals
     *(s for t in ("chain", "seals", "certificate_actions", "trends") for s in _append_only(t)),
 ))
 
-MIGRATIONS: tuple[Migration, ...] = (V1, V2, V3, V4)
+# a uuid4 in SQL (the migration is plain statements): 122 random bits, version 4, variant 1
+_UUID4 = ("lower(hex(randomblob(4)) || '-' || hex(randomblob(2)) || '-4' || "
+          "substr(hex(randomblob(2)), 2) || '-' || substr('89ab', 1 + abs(random()) % 4, 1) ||"
+          " substr(hex(randomblob(2)), 2) || '-' || hex(randomblob(6)))")
+
+V5 = Migration(5, "the store's identity: a uuid4 made once, which keys its rows in the lab "
+               "store (a copy of the file keeps it, and the lab refuses the copy)", (
+    """CREATE TABLE store_identity (
+        id INTEGER PRIMARY KEY CHECK (id = 1), -- one row
+        store_uid TEXT NOT NULL,
+        created_at TEXT NOT NULL
+    )""",
+    f"INSERT INTO store_identity (id, store_uid, created_at) VALUES (1, {_UUID4}, "
+    "strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))",
+    *_append_only("store_identity"),
+))
+
+MIGRATIONS: tuple[Migration, ...] = (V1, V2, V3, V4, V5)
 SCHEMA_VERSION = MIGRATIONS[-1].version
 
 
