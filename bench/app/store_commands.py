@@ -29,7 +29,8 @@ def add_parsers(sub: a.Subparsers) -> None:
     runs.set_defaults(func=cmd_runs)
 
     show = sub.add_parser("show", help="show one run: record, results, checks, events")
-    show.add_argument("run", metavar="RUN", help="run id or uid (R-YYYYMMDD-NNNN, R-YYYYMMDD-B2-NNNN)")
+    show.add_argument("run", metavar="RUN",
+                      help="run id or uid (R-YYYYMMDD-NNNN, R-YYYYMMDD-B2-NNNN)")
     show.add_argument("--config", type=Path, metavar="FILE")
     show.add_argument("--json", action="store_true",
                       help="print run, results, measurements and events as JSON")
