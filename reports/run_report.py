@@ -17,19 +17,20 @@ from typing import Any
 import numpy as np
 
 from bench.integrity.chain import ChainStatus
+from bench.integrity.reader import RunReader
 from bench.outcomes import overall
-from bench.store import Run, Store, StoredCertificate, StoredResult
+from bench.store import Run, StoredCertificate, StoredResult
 
 JSON_SCHEMA_VERSION = 1
 
 
-def state_text(store: Store, run: Run) -> str:
+def state_text(store: RunReader, run: Run) -> str:
     """``finished FAIL``; ``running?`` for a run a read-only store still marks running (it
     could not be checked, nor marked interrupted if its process is gone)."""
     return run.state + ("?" if store.read_only and run.status == "running" else "")
 
 
-def format_run(store: Store, key: str, integrity: ChainStatus | None = None) -> str:
+def format_run(store: RunReader, key: str, integrity: ChainStatus | None = None) -> str:
     """The run as ``magbench show`` prints it; ``integrity``: its chain and seal, checked."""
     run = store.get_run(key)
     lines = [f"run {run.uid} (id {run.id}): {run.procedure} v{run.procedure_version}",
@@ -71,7 +72,7 @@ def _limit(value: float | None) -> str:
 
 
 # --- JSON -------------------------------------------------------------------------------
-def run_json(store: Store, run: Run) -> dict[str, Any]:
+def run_json(store: RunReader, run: Run) -> dict[str, Any]:
     """Every field of the run record, plus ``state`` (as ``runs`` shows it) and
     ``sensor_serial`` (from ``devices``, for filtering)."""
     doc = dataclasses.asdict(run)
@@ -80,13 +81,13 @@ def run_json(store: Store, run: Run) -> dict[str, Any]:
     return doc
 
 
-def runs_document(store: Store, limit: int) -> dict[str, Any]:
+def runs_document(store: RunReader, limit: int) -> dict[str, Any]:
     """``magbench runs --json``: the newest ``limit`` runs, newest first."""
     return {"schema_version": JSON_SCHEMA_VERSION, "read_only": store.read_only,
             "runs": [run_json(store, r) for r in store.list_runs(limit)]}
 
 
-def show_document(store: Store, key: str, integrity: ChainStatus | None = None
+def show_document(store: RunReader, key: str, integrity: ChainStatus | None = None
                   ) -> dict[str, Any]:
     """``magbench show --json``: the run, its results by method, measurements, events,
     certificates and (given) the check of its chain and seal."""

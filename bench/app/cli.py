@@ -18,15 +18,24 @@ from bench.app import (
     console,
     demo,
     key_commands,
+    lab_commands,
     report_commands,
     runner,
     sim_commands,
     store_commands,
+    sync_commands,
     tool_commands,
 )
 from bench.app.arguments import EXIT_TERMINATED, EXIT_USAGE, OneLineParser
 from bench.app.nightly import campaign
-from bench.errors import DeviceUnavailable, StoreWriteError, Terminated, UserInputError
+from bench.errors import (
+    DeviceUnavailable,
+    LabConflict,
+    LabUnreachable,
+    StoreWriteError,
+    Terminated,
+    UserInputError,
+)
 from bench.ports import DeviceError
 
 EXIT_DEVICE, EXIT_INTERRUPTED = 4, 130
@@ -34,7 +43,7 @@ EXIT_DEVICE, EXIT_INTERRUPTED = 4, 130
 # Each command module declares its own subcommands; this order is the order of `--help`.
 COMMAND_MODULES = (calibrate_commands, sim_commands, runner, store_commands, report_commands,
                    certificate_commands, config_commands, console, demo, campaign,
-                   key_commands, tool_commands)
+                   key_commands, tool_commands, lab_commands, sync_commands)
 
 
 def build_parser() -> OneLineParser:
@@ -72,6 +81,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserInputError as exc:
         print(f"magbench: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except LabUnreachable as exc:  # nothing lost: the journal keeps it, the next sync resumes
+        print(f"magbench: lab store unreachable: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except LabConflict as exc:  # the sync stopped; nothing was overwritten
+        print(f"magbench: error: {exc}", file=sys.stderr)
+        return 1
     except Terminated:
         print("magbench: terminated (SIGTERM)", file=sys.stderr)
         return EXIT_TERMINATED

@@ -26,6 +26,8 @@ def add_parsers(sub: a.Subparsers) -> None:
     runs.add_argument("--limit", type=int, default=20)
     runs.add_argument("--json", action="store_true",
                       help="print the runs as JSON (schema in the README)")
+    runs.add_argument("--station", metavar="CODE",
+                      help="read the lab store instead: `all` stations' runs or one's (B2)")
     runs.set_defaults(func=cmd_runs)
 
     show = sub.add_parser("show", help="show one run: record, results, checks, events")
@@ -34,6 +36,9 @@ def add_parsers(sub: a.Subparsers) -> None:
     show.add_argument("--config", type=Path, metavar="FILE")
     show.add_argument("--json", action="store_true",
                       help="print run, results, measurements and events as JSON")
+    show.add_argument("--station", metavar="CODE",
+                      help="read the lab store instead: the run of station CODE (or `all`: "
+                           "the code comes from the uid, R-…-B2-NNNN or B2:R-…)")
     show.add_argument("--keys", type=Path, metavar="DIR",
                       help="the keys folder whose lab CA checks the run's seal (default: "
                            "keys/ beside the store)")
@@ -68,6 +73,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
     if args.limit < 1:
         raise UserInputError(f"--limit must be ≥ 1 (got {args.limit}): the number of newest "
                              "runs to list")
+    if args.station is not None:
+        from bench.app.lab_commands import cmd_lab_runs
+
+        return cmd_lab_runs(args)
     with _store(args.config) as store:
         if args.json:
             print(to_json_text(runs_document(store, args.limit)))
@@ -86,6 +95,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from reports.run_report import format_run, show_document, to_json_text
 
+    if args.station is not None:
+        from bench.app.lab_commands import cmd_lab_show
+
+        return cmd_lab_show(args)
     config = load_config(args.config)
     with _store(args.config, config) as store:
         integrity = verify_run(store, args.run, lab_trust(args, config))

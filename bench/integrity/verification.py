@@ -90,6 +90,22 @@ def verify_run(store: StoredChain, run: Any, trust: Trust | None = None) -> Chai
                        previous)
 
 
+def uncovered(ids: Sequence[int], ranges: Sequence[Sequence[int]]) -> int:
+    """How many of ``ids`` lie in none of the ``[first, last]`` ranges (a store's
+    ``unchained_rows`` counts a table's stray rows with it)."""
+    import numpy as np
+
+    a = np.asarray(ids, dtype=np.int64)
+    r = np.array(ranges, dtype=np.int64).reshape(-1, 2)
+    if not len(r):
+        return int(a.size)
+    r = r[np.argsort(r[:, 0], kind="stable")]
+    # the range that starts last at or before each id: it covers the id or none does
+    k = np.searchsorted(r[:, 0], a, side="right") - 1
+    inside = (k >= 0) & (a <= r[np.maximum(k, 0), 1])
+    return int(a.size - np.count_nonzero(inside))
+
+
 def _covers_text(covers: dict[str, list[int]]) -> str:
     return ", ".join(f"{name} {a}" + (f"–{b}" if b != a else "")
                      for name, (a, b) in covers.items())

@@ -8,8 +8,6 @@ import sqlite3
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from bench.integrity.chain import (
     COVERED_COLUMNS,
     GENESIS,
@@ -19,6 +17,7 @@ from bench.integrity.chain import (
     content_digest,
     record_digest,
 )
+from bench.integrity.verification import uncovered
 
 if TYPE_CHECKING:
     pass
@@ -76,16 +75,9 @@ class ChainLinks(StoreFile):
         """Rows of the run that no record covers, counted per table (none when intact)."""
         ref, stray = self._ref(run), {}
         for table in WHOLLY_CHAINED:
-            ids = np.array([i for (i,) in self._rows(
-                f"SELECT id FROM {table} WHERE run_id = ?", (ref.id,))], dtype=np.int64)
-            ranges = np.array([r.covers[table] for r in records if table in r.covers],
-                              dtype=np.int64).reshape(-1, 2)
-            ranges = ranges[np.argsort(ranges[:, 0], kind="stable")]
-            # the range that starts last at or before each id: it covers the id or none does
-            k = np.searchsorted(ranges[:, 0], ids, side="right") - 1
-            inside = (k >= 0) & (ids <= ranges[np.maximum(k, 0), 1]) if len(ranges) else \
-                np.zeros(ids.shape, bool)
-            n = int(ids.size - np.count_nonzero(inside))
+            n = uncovered([i for (i,) in self._rows(
+                f"SELECT id FROM {table} WHERE run_id = ?", (ref.id,))],
+                [r.covers[table] for r in records if table in r.covers])
             if n:
                 stray[table] = n
         return stray

@@ -89,13 +89,7 @@ class RunData(StoreFile):
     def results(self, run: RunKey) -> list[StoredResult]:
         rows = self._query("SELECT * FROM results WHERE run_id = ? ORDER BY id",
                            (self._ref(run).id,))
-        return [StoredResult(
-            r["id"], r["run_id"], r["created_at"], r["method"], r["model"],
-            np.array(json.loads(r["K"]), dtype=float), np.array(json.loads(r["b"]), dtype=float),
-            r["field_ref_uT"], r["dip_ref_deg"], json.loads(r["metrics"]),
-            json.loads(r["observability"]), r["runtime_s"], r["evaluations"], r["seed"],
-            None if r["history"] is None else np.array(json.loads(r["history"]), dtype=float),
-            json.loads(r["notes"]), **_details(r["details"])) for r in rows]
+        return [result_from_row(r) for r in rows]
 
     def add_measurement(self, run: RunKey, name: str, value: float, unit: str,
                         low: float | None, high: float | None, verdict: str,
@@ -121,6 +115,17 @@ class RunData(StoreFile):
                            (self._ref(run).id,))
         return [Measurement(r["id"], r["run_id"], r["name"], r["value"], r["unit"], r["low"],
                             r["high"], r["verdict"], r["station"], r["t"]) for r in rows]
+
+
+def result_from_row(r: Any) -> StoredResult:
+    """A results row (any mapping of its columns: the journal's, or the lab store's)."""
+    return StoredResult(
+        r["id"], r["run_id"], r["created_at"], r["method"], r["model"],
+        np.array(json.loads(r["K"]), dtype=float), np.array(json.loads(r["b"]), dtype=float),
+        r["field_ref_uT"], r["dip_ref_deg"], json.loads(r["metrics"]),
+        json.loads(r["observability"]), r["runtime_s"], r["evaluations"], r["seed"],
+        None if r["history"] is None else np.array(json.loads(r["history"]), dtype=float),
+        json.loads(r["notes"]), **_details(r["details"]))
 
 
 def _details(text: str | None) -> dict[str, Any]:

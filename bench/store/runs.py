@@ -163,14 +163,14 @@ class Runs(StoreFile):
             rows = self._query(self._RUN_SQL + " WHERE r.uid = ?", (key,))
         if not rows:
             raise UserInputError(f"no run {key}; `magbench runs` lists them")
-        return _run(rows[0])
+        return run_from_row(rows[0])
 
     def list_runs(self, limit: int = 50) -> list[Run]:
         """The newest ``limit`` (≥ 1) runs, newest first, with their sample counts."""
         if limit < 1:  # SQLite reads LIMIT -1 as "no limit"
             raise ValueError(f"limit must be at least 1, not {limit}")
-        return [_run(r) for r in self._query(self._RUN_SQL + " ORDER BY r.id DESC LIMIT ?",
-                                             (limit,))]
+        return [run_from_row(r) for r in self._query(
+            self._RUN_SQL + " ORDER BY r.id DESC LIMIT ?", (limit,))]
 
     def latest_run(self, procedure: str | None = None, status: str | None = None,
                    sensor_serial: str | None = None) -> Run | None:
@@ -182,7 +182,7 @@ class Runs(StoreFile):
                            "(?2 IS NULL OR r.status = ?2) AND (?3 IS NULL OR "
                            "json_extract(r.devices, '$.sensor.serial') = ?3) "
                            "ORDER BY r.id DESC LIMIT 1", (procedure, status, sensor_serial))
-        return _run(rows[0]) if rows else None
+        return run_from_row(rows[0]) if rows else None
 
     def _ref(self, run: RunKey) -> RunRef:
         if isinstance(run, RunRef):
@@ -192,7 +192,8 @@ class Runs(StoreFile):
         return self.get_run(run).ref
 
 
-def _run(r: sqlite3.Row) -> Run:
+def run_from_row(r: Any) -> Run:
+    """A runs row with its ``sample_count`` (any mapping: the journal's, or the lab's)."""
     return Run(r["id"], r["uid"], r["procedure"], r["procedure_version"],
                json.loads(r["parameters"]), json.loads(r["bench_config"]),
                json.loads(r["devices"]), r["operator"], r["software_version"], r["status"],

@@ -1,0 +1,125 @@
+"""``magbench lab register``, ``sync --once`` and the lab's view, against a real PostgreSQL:
+runs arrive whole and verified, exactly once, and the lab copy equals the journal."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import psycopg
+import pytest
+from helpers.lab_bench import assert_lab_equals_journal, record_run, test_sealer, write_config
+
+from bench.app import cli
+from bench.store import Store
+
+pytestmark = pytest.mark.postgres
+
+
+@pytest.fixture
+def bench(tmp_path: Path, lab_url: str) -> dict[str, Any]:
+    """Bench B2: a journal with two sealed runs, one unsealed, one still running;
+    registered with a fresh lab store."""
+    path = tmp_path / "b2.sqlite"
+    sealer = test_sealer()
+    with Store.open(path) as store:
+        uids = [record_run(store, 120, sealer=sealer), record_run(store, 30, sealer=sealer),
+                record_run(store, 10), record_run(store, 5, end=False)]
+        store_uid = store.store_uid()
+    config = write_config(tmp_path, path, "B2", lab_url)
+    assert cli.main(["lab", "register", "--config", str(config)]) == 0
+    return {"config": config, "path": path, "uids": uids, "store_uid": store_uid,
+            "url": lab_url, "sealer": sealer}
+
+
+def magbench(capsys: Any, *argv: str) -> tuple[int, str, str]:
+    code = cli.main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_sync_pushes_every_ended_run_whole_and_verified(bench, capsys) -> None:
+    code, out, err = magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    assert (code, err) == (0, "")
+    a, b, c, running = bench["uids"]
+    assert f"arrived {a} (sealed)" in out and f"arrived {b} (sealed)" in out
+    assert f"arrived {c} (unsealed)" in out and running not in out
+    assert "0 pending" in out
+    with psycopg.connect(bench["url"]) as conn:
+        assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])
+
+
+def test_a_second_sync_inserts_nothing_and_one_arrival_stays(bench, capsys) -> None:
+    magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    code, out, _ = magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    assert code == 0 and "synced 0 run(s)" in out and ", 0 new," in out
+    with psycopg.connect(bench["url"]) as conn:
+        [(n,)] = conn.execute("SELECT count(*) FROM arrivals").fetchall()
+        [(beats,)] = conn.execute("SELECT count(*) FROM heartbeats").fetchall()
+        assert (n, beats) == (3, 2)
+        assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])
+
+
+def test_rows_added_after_arrival_follow_and_the_running_run_arrives_once_ended(
+        bench, capsys) -> None:
+    magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    with Store.open(bench["path"]) as store:
+        store.export_csv(bench["uids"][0], bench["path"].parent / "a.csv")  # an audit row
+        store.finish_run(bench["uids"][3], "aborted", "operator", sealer=bench["sealer"])
+    code, out, _ = magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    assert code == 0 and f"arrived {bench['uids'][3]} (sealed)" in out
+    with psycopg.connect(bench["url"]) as conn:
+        assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])
+
+
+def test_the_lab_view_lists_and_shows_arrived_runs_with_their_station(bench, capsys) -> None:
+    magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    code, out, _ = magbench(capsys, "runs", "--station", "all", "--json", "--config",
+                            str(bench["config"]))
+    doc = json.loads(out)
+    assert code == 0 and [r["uid"] for r in doc["runs"]] == bench["uids"][2::-1]
+    assert {(r["station_code"], r["store_uid"], r["synced"], r["station"])
+            for r in doc["runs"]} == {("B2", bench["store_uid"], True, "Bench B2")}
+    code, out, _ = magbench(capsys, "show", bench["uids"][0], "--station", "all",
+                            "--config", str(bench["config"]))
+    assert code == 0 and "chain intact, sealed by bench test key" in out
+    assert "lab store: station B2" in out
+    code, _, err = magbench(capsys, "show", bench["uids"][3], "--station", "B2",
+                            "--config", str(bench["config"]))
+    assert code == 2 and "not synced yet?" in err  # still running: not in the lab
+
+
+def test_an_edited_lab_row_shows_as_tampered(bench, capsys) -> None:
+    magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    with psycopg.connect(bench["url"], autocommit=True) as conn:
+        conn.execute("UPDATE samples SET mx = mx + 1e-6 WHERE id = (SELECT min(id) FROM "
+                     "samples)")
+    code, out, _ = magbench(capsys, "show", bench["uids"][0], "--station", "B2",
+                            "--config", str(bench["config"]))
+    assert code == 0 and "TAMPERED at record" in out
+
+
+def test_a_copied_store_is_refused(bench, capsys, tmp_path) -> None:
+    copy = tmp_path / "copy.sqlite"
+    copy.write_bytes(bench["path"].read_bytes())
+    b3 = write_config(tmp_path, copy, "B3", bench["url"])
+    code, _, err = magbench(capsys, "lab", "register", "--config", str(b3))
+    assert code == 2 and "already registered to station B2" in err
+    code, _, err = magbench(capsys, "sync", "--once", "--config", str(b3))
+    assert code == 1 and "a copied store" in err
+
+
+def test_a_refused_port_is_exit_4_in_one_line(bench, capsys, tmp_path) -> None:
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = write_config(tmp_path / "x", bench["path"], "B2",
+                          f"postgresql://bench@127.0.0.1:{port}/lab") \
+        if (tmp_path / "x").mkdir() is None else None
+    code, out, err = magbench(capsys, "sync", "--once", "--config", str(config))
+    assert code == 4 and out == "" and err.count("\n") == 1
+    assert err.startswith("magbench: lab store unreachable: cannot reach the lab store at "
+                          f"postgresql://bench@127.0.0.1:{port}/lab")
