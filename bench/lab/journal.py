@@ -62,6 +62,11 @@ class Journal:
         return self._conn.execute("SELECT id, uid FROM runs WHERE status <> 'running' "
                                   "ORDER BY id").fetchall()
 
+    def chain_heads(self) -> dict[int, str]:
+        """Each run's last chain digest (SQLite takes the bare column from the max row)."""
+        return {r: d for r, d, _ in self._conn.execute(
+            "SELECT run_id, digest, max(n) FROM chain GROUP BY run_id")}
+
     def head(self) -> tuple[int | None, str | None]:
         """The journal's last audit id and its newest run's uid (for the heartbeat)."""
         [(audit,)] = self._conn.execute("SELECT max(id) FROM audit").fetchall()

@@ -111,11 +111,12 @@ class Sync:
         check_version(self.conn)
         self._prepare()
         arrived = self._arrived()
+        self._check_arrived(arrived)
         cursors = {t: self._lab_max(t) for t, _ in TAIL_PARTS}
         for run_id, uid in self.journal.ended_runs():
             if run_id not in arrived:
                 state = self.push_run(run_id, uid, report)
-                arrived.add(run_id)
+                arrived[run_id] = None
                 report.arrived.append((lab_uid(self.station.code, uid), state))
         ids = json.dumps(sorted(arrived))
         for table, where in TAIL_PARTS:
@@ -200,11 +201,28 @@ class Sync:
                           "row edited); nothing was overwritten and the sync stops")
 
     # --- lab state -----------------------------------------------------------------------
-    def _arrived(self) -> set[int]:
-        rows = self.conn.execute("SELECT run_id FROM arrivals WHERE store_uid = %s",
+    def _arrived(self) -> dict[int, str | None]:
+        """The arrived runs of this store: their ids and chain heads."""
+        rows = self.conn.execute("SELECT run_id, head FROM arrivals WHERE store_uid = %s",
                                  (self.station.store_uid,)).fetchall()
         self.conn.commit()
-        return {r[0] for r in rows}
+        return dict(rows)
+
+    def _check_arrived(self, arrived: dict[int, str | None]) -> None:
+        """Each arrived run's chain head is the journal's: else the lab holds another
+        store's run under this store's uid (a copy that went its own way) or the journal
+        was changed after the run arrived."""
+        heads = self.journal.chain_heads()
+        uids = dict(self.journal.ended_runs())
+        for run_id, head in sorted(arrived.items()):
+            if heads.get(run_id) != head:
+                uid = uids.get(run_id, f"id {run_id}")
+                raise LabConflict(
+                    f"run {lab_uid(self.station.code, str(uid))} (store_uid "
+                    f"{self.station.store_uid}, id {run_id}) of station {self.station.code}: "
+                    "the lab's copy ends in another chain head than this journal's (a "
+                    "copied store, or a journal changed after the sync); nothing was "
+                    "overwritten and the sync stops")
 
     def _lab_max(self, table: str) -> int:
         [(top,)] = self.conn.execute(f"SELECT coalesce(max(id), 0) FROM {table} WHERE "

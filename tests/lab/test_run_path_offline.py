@@ -6,7 +6,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.subprocess
 def test_the_run_path_does_not_load_psycopg() -> None:
     code = ("import sys, bench.run.engine, bench.run.store_subscriber, bench.acquisition.loop,"
             " bench.store, bench.app.bench_factory; "
