@@ -78,6 +78,11 @@ def run_json(store: RunReader, run: Run) -> dict[str, Any]:
     doc = dataclasses.asdict(run)
     doc["state"] = state_text(store, run)
     doc["sensor_serial"] = (run.devices.get("sensor") or {}).get("serial")
+    # the lab's identity of the run: its bench's code (as configured for the run), the
+    # store it was recorded in, and whether it is in the lab store (null: not asked)
+    doc["station_code"] = (run.bench_config.get("station") or {}).get("code")
+    doc["store_uid"] = store.store_uid()
+    doc["synced"] = getattr(store, "synced", None)
     return doc
 
 

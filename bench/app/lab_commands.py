@@ -89,7 +89,7 @@ def cmd_lab_runs(args: argparse.Namespace) -> int:
         if args.json:
             docs = []
             for station, run, _arrived in found:
-                doc = run_json(_ReadOnly(), run)
+                doc = run_json(_LabRun(station.store_uid), run)
                 doc.update(station_code=station.code, store_uid=station.store_uid,
                            synced=True, lab_uid=lab_uid(station.code, run.uid))
                 docs.append(doc)
@@ -108,8 +108,17 @@ def cmd_lab_runs(args: argparse.Namespace) -> int:
     return 0
 
 
-class _ReadOnly:
-    read_only = True  # the lab's view: a run shown is an ended, arrived run
+class _LabRun:
+    """What ``run_json`` asks of a store, for a run listed from the lab."""
+
+    read_only = True
+    synced = True  # the lab's view shows arrived runs only
+
+    def __init__(self, store_uid: str) -> None:
+        self._uid = store_uid
+
+    def store_uid(self) -> str:
+        return self._uid
 
 
 def cmd_lab_show(args: argparse.Namespace) -> int:

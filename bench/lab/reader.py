@@ -98,16 +98,21 @@ class LabStore:
 
     def __init__(self, conn: Any, station: Station, *, arrived_only: bool = True) -> None:
         self.conn, self.station = conn, station
-        self.store_uid = station.store_uid
+        self._uid = station.store_uid
         self.arrived_only = arrived_only
         self.notes: list[str] = []
 
     def _query(self, sql: str, args: dict[str, Any] | None = None) -> list[dict[str, Any]]:
         with self.conn.cursor(row_factory=_dict_row()) as cur:
-            return cur.execute(sql, {"s": self.store_uid, **(args or {})}).fetchall()
+            return cur.execute(sql, {"s": self._uid, **(args or {})}).fetchall()
 
     def _tuples(self, sql: str, args: dict[str, Any] | None = None) -> list[tuple[Any, ...]]:
-        return self.conn.execute(sql, {"s": self.store_uid, **(args or {})}).fetchall()
+        return self.conn.execute(sql, {"s": self._uid, **(args or {})}).fetchall()
+
+    def store_uid(self) -> str:
+        return self._uid
+
+    synced = True  # every run a reader sees here has arrived
 
     # --- runs ---------------------------------------------------------------------
     def _runs(self, where: str, args: dict[str, Any], tail: str = "") -> list[Run]:

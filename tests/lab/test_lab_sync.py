@@ -123,3 +123,29 @@ def test_a_refused_port_is_exit_4_in_one_line(bench, capsys, tmp_path) -> None:
     assert code == 4 and out == "" and err.count("\n") == 1
     assert err.startswith("magbench: lab store unreachable: cannot reach the lab store at "
                           f"postgresql://bench@127.0.0.1:{port}/lab")
+
+
+@pytest.mark.subprocess
+def test_sync_watch_pushes_a_run_once_it_ends_and_stops_on_sigterm(bench) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    watch = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync", "--watch",
+                              "--interval", "0.2", "--config", str(bench["config"])],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with Store.open(bench["path"]) as store:
+            store.finish_run(bench["uids"][3], "finished", "done", sealer=bench["sealer"])
+        deadline = time.monotonic() + 60  # a bound on a hang, not a speed figure
+        with psycopg.connect(bench["url"], autocommit=True) as conn:
+            while conn.execute("SELECT count(*) FROM arrivals").fetchone()[0] < 4:
+                assert watch.poll() is None and time.monotonic() < deadline
+                time.sleep(0.1)
+    finally:
+        watch.send_signal(signal.SIGTERM)
+        out, err = watch.communicate(timeout=30)
+    assert watch.returncode == 143 and f"arrived {bench['uids'][3]} (sealed)" in out
+    with psycopg.connect(bench["url"]) as conn:
+        assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])

@@ -20,7 +20,8 @@ from bench.store import Run, Store
 from reports.run_report import result_json
 from sim_drivers.datasets import full_attitude
 
-RUN_KEYS = {f.name for f in dataclasses.fields(Run)} | {"state", "sensor_serial"}
+RUN_KEYS = {f.name for f in dataclasses.fields(Run)} | {"state", "sensor_serial", "station_code",
+                                                  "store_uid", "synced"}
 SHOW_KEYS = {"schema_version", "read_only", "run", "results", "measurements", "events",
              "certificates", "integrity"}
 
