@@ -35,11 +35,11 @@ def add_parsers(sub: a.Subparsers) -> None:
 @contextlib.contextmanager
 def lab_connection(config: BenchConfig, url: str | None = None) -> Iterator[tuple[Any, str]]:
     """A connection to the configured lab store whose schema this client can use."""
-    from bench.lab.connection import connect, lab_url
+    from bench.lab.connection import connect, lab_errors, lab_url
     from bench.lab.schema import check_version
 
     url = lab_url(config, url)
-    with connect(url, config.lab.timeout_s) as conn:
+    with lab_errors(url), connect(url, config.lab.timeout_s) as conn:
         check_version(conn)
         yield conn, url
 

@@ -56,12 +56,12 @@ def bench_key(args: argparse.Namespace, config: BenchConfig) -> Any:
 
 def sync_once(config: BenchConfig, key: Any = None, **options: Any) -> Any:
     """One sync of the configured bench (the CLI's and the benchmark's)."""
-    from bench.lab.connection import connect, lab_url
+    from bench.lab.connection import connect, lab_errors, lab_url
     from bench.lab.journal import open_journal
     from bench.lab.sync import Sync, registered_station
 
     url = lab_url(config)
-    with open_journal(config.store.path) as journal, \
+    with open_journal(config.store.path) as journal, lab_errors(url), \
             connect(url, config.lab.timeout_s) as conn:
         assert journal.store_uid is not None
         station = registered_station(conn, journal.store_uid, config.station.code)

@@ -7,7 +7,9 @@ psycopg is imported here, when a connection is made, and nowhere else: a bench w
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from bench.config import BenchConfig, lab_url_problem
@@ -63,6 +65,19 @@ def connect(url: str, timeout_s: float = 10.0, *, autocommit: bool = False
     except psycopg.OperationalError as exc:
         raise LabUnreachable(f"cannot reach the lab store at {redacted(url)}: "
                              f"{first_line(exc)}") from None
+
+
+@contextlib.contextmanager
+def lab_errors(url: str) -> Iterator[None]:
+    """A connection lost inside the block becomes ``LabUnreachable`` (one line, exit 4)."""
+    try:
+        yield
+    except LabUnreachable:
+        raise
+    except Exception as exc:
+        if is_connection_error(exc):
+            raise unreachable(exc, url) from None
+        raise
 
 
 def unreachable(exc: BaseException, url: str) -> LabUnreachable:

@@ -25,7 +25,7 @@ from functools import cache
 from typing import Any
 
 from bench.errors import UserInputError
-from bench.lab.connection import connect
+from bench.lab.connection import connect, lab_errors
 from bench.store.schema import MIGRATIONS as JOURNAL_MIGRATIONS
 
 # the journal's tables a run's push carries, in the order a run is pushed
@@ -72,7 +72,10 @@ def mirror_columns() -> dict[str, tuple[Column, ...]]:
 
 def _mirror_table(table: str) -> list[str]:
     cols = mirror_columns()[table]
-    lines = ["store_uid uuid NOT NULL REFERENCES stations(store_uid)"]
+    # a run's store must be registered; its rows refer to their run (a foreign key a row
+    # costs the insert: one to the run, none straight to the station)
+    lines = ["store_uid uuid NOT NULL" + (" REFERENCES stations(store_uid)"
+                                          if table == "runs" else "")]
     lines += [f"{quoted(c.name)} {c.pg_type}{' NOT NULL' if c.not_null else ''}"
               for c in cols]
     lines.append("PRIMARY KEY (store_uid, id)")
@@ -155,7 +158,7 @@ def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
     """Create or upgrade the lab schema in one transaction under an advisory lock;
     returns (version before, version after)."""
     known = lab_schema_version()
-    with connect(url, timeout_s) as conn:
+    with lab_errors(url), connect(url, timeout_s) as conn:
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (ADVISORY_LOCK,))
         conn.execute("""CREATE TABLE IF NOT EXISTS magbench_schema (
             version integer PRIMARY KEY, description text NOT NULL,

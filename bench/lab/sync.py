@@ -29,7 +29,7 @@ from typing import Any
 from bench import __version__
 from bench.errors import LabConflict, LabUnreachable, UserInputError
 from bench.integrity.verification import verify_run
-from bench.lab.connection import is_connection_error, unreachable
+from bench.lab.connection import lab_errors
 from bench.lab.journal import Journal
 from bench.lab.reader import LabStore, Station, lab_uid
 from bench.lab.schema import check_version, column_list, mirror_columns
@@ -93,13 +93,10 @@ class Sync:
         ``LabUnreachable`` when the connection fails (nothing lost: the next sync redoes
         the run it was on), ``LabConflict`` on a difference."""
         try:
-            return self._once()
+            with lab_errors(self.url):
+                return self._once()
         except (LabConflict, UserInputError):
             self._rollback()
-            raise
-        except Exception as exc:
-            if is_connection_error(exc):
-                raise unreachable(exc, self.url) from None
             raise
 
     def _rollback(self) -> None:

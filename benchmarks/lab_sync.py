@@ -1,0 +1,246 @@
+"""Benchmark: the lab sync (issue 24) against a throwaway PostgreSQL on this machine.
+
+    .venv/bin/python benchmarks/lab_sync.py [--runs 50] [--samples 100000]
+
+1. Throughput: one run of ``--samples`` samples pushed by ``Sync.once`` (rows/s over every
+   table the run has).
+2. Faults: 2 benches × ``--runs`` runs (each 400 samples, sealed) plus the big run, synced
+   by two benches at once while the server is killed twice (``pg_ctl stop -m immediate``,
+   restarted a second later) and 5 connections are cut (``pg_terminate_backend``); each
+   bench retries until every run arrived.  Then: rows lost (journal rows not in the lab),
+   duplicates, and runs whose chain and seal do not verify on the lab copy.
+3. Lag: ``magbench sync --watch --interval 1`` beside a bench ending a run every 0.4 s;
+   the time from a run's end to its arrival (both on this machine's clock), p95.
+4. The bench's sample-commit latency: batches of 50 rows flushed through a SampleWriter
+   (what the engine does), p95 alone and while a sync reads the same journal for a run of
+   ``--samples`` samples.
+
+The server comes from Debian's binaries (``tests/helpers/postgres.py``, the tests'
+harness; MAGBENCH_PG_BIN or /usr/lib/postgresql/*/bin).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from targets import target  # benchmarks/targets.py, beside this script
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+import psycopg  # noqa: E402
+from helpers.lab_bench import record_run, test_sealer, write_config  # noqa: E402
+from helpers.postgres import pg_bin, pg_server  # noqa: E402
+
+from bench.app import cli  # noqa: E402
+from bench.app.sync_commands import sync_once  # noqa: E402
+from bench.config import load_config  # noqa: E402
+from bench.errors import LabUnreachable  # noqa: E402
+from bench.integrity.verification import verify_run  # noqa: E402
+from bench.lab.reader import LabStore, stations  # noqa: E402
+from bench.lab.schema import MIRRORED, migrate  # noqa: E402
+from bench.ports import Sample  # noqa: E402
+from bench.store import Store  # noqa: E402
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+def new_bench(folder: Path, code: str, url: str) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    config = write_config(folder, folder / f"{code}.sqlite", code, url)
+    with Store.open(folder / f"{code}.sqlite"):
+        pass
+    assert cli.main(["lab", "register", "--config", str(config)]) == 0
+    return config
+
+
+def sync(config: Path, **options: Any) -> Any:
+    return sync_once(load_config(config), **options)
+
+
+def throughput(folder: Path, url: str, samples: int) -> Path:
+    config = new_bench(folder / "big", "BIG", url)
+    with Store.open(load_config(config).store.path) as store:
+        record_run(store, samples, code="BIG", sealer=test_sealer(), batch=5000)
+    report = sync(config)
+    rate = report.rows_sent / report.seconds
+    print(f"throughput: {report.rows_sent} rows of a {samples}-sample run in "
+          f"{report.seconds:.2f} s ({report.chunks} chunks)")
+    target("lab_sync_rows_per_s", rate, ">=", 20_000)
+    return config
+
+
+def faults(folder: Path, url: str, pg: Any, runs: int, big: Path) -> None:
+    sealer = test_sealer()
+    benches = [new_bench(folder / code, code, url) for code in ("B1", "B2")]
+    for config in benches:
+        with Store.open(load_config(config).store.path) as store:
+            for _ in range(runs):
+                record_run(store, 400, code=load_config(config).station.code, sealer=sealer)
+    benches.append(big)
+    with Store.open(load_config(big).store.path) as store:  # a second big-store run
+        record_run(store, 2000, code="BIG", sealer=sealer)
+    plan = iter(["kill", "cut", "cut", "kill", "cut", "cut", "cut"])
+    chunks, lock, done = [0], threading.Lock(), {"kill": 0, "cut": 0}
+
+    def fault(table: str, rows: int) -> None:
+        with lock:
+            chunks[0] += 1
+            if chunks[0] % 6:
+                return
+            what = next(plan, None)
+        if what == "kill":
+            pg.stop_immediate()
+            threading.Timer(1.0, pg.start).start()
+        elif what == "cut":
+            with psycopg.connect(url, autocommit=True) as admin:
+                admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                              "WHERE application_name = 'magbench' AND pid <> "
+                              "pg_backend_pid()")
+        if what:
+            done[what] += 1
+
+    retries = [0]
+
+    def until_arrived(config: Path) -> None:
+        while True:
+            try:
+                sync(config, chunk_rows=2000, on_chunk=fault)
+                return
+            except LabUnreachable:
+                retries[0] += 1
+                time.sleep(0.5)
+
+    start = time.perf_counter()
+    threads = [threading.Thread(target=until_arrived, args=(c,)) for c in benches]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - start
+    lost = duplicates = unverified = total = 0
+    with psycopg.connect(url) as conn:
+        for config in benches:
+            path = Path(load_config(config).store.path)
+            with Store.open(path) as store:
+                uid = store.store_uid()
+                for table in MIRRORED:
+                    [(n_journal,)] = store._rows(f"SELECT count(*) FROM {table}")
+                    [(n_lab, n_distinct)] = conn.execute(
+                        f"SELECT count(*), count(DISTINCT id) FROM {table} WHERE "
+                        "store_uid = %s", (uid,)).fetchall()
+                    total += n_journal
+                    lost += n_journal - n_distinct
+                    duplicates += n_lab - n_distinct
+                [station] = stations(conn, load_config(config).station.code)
+                lab = LabStore(conn, station)
+                for run in store.list_runs(10_000):
+                    here, there = verify_run(store, run.uid), verify_run(lab, run.uid)
+                    unverified += not (there.state == here.state == "sealed"
+                                       and there.head == here.head)
+    print(f"faults: {total} rows in 3 journals, {done['kill']} server kills and "
+          f"{done['cut']} cut connections, {retries[0]} retries, {wall:.1f} s")
+    target("lab_sync_server_kills", done["kill"], ">=", 2)
+    target("lab_sync_cut_connections", done["cut"], ">=", 5)
+    target("lab_sync_lost_rows", lost, "<=", 0)
+    target("lab_sync_duplicate_rows", duplicates, "<=", 0)
+    target("lab_sync_unverified_runs", unverified, "<=", 0)
+
+
+def lag(folder: Path, url: str, runs: int = 20) -> None:
+    config = new_bench(folder / "lag", "LAG", url)
+    sealer = test_sealer()
+    watch = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync", "--watch",
+                              "--interval", "1", "--config", str(config)],
+                             stdout=subprocess.DEVNULL, cwd=ROOT)
+    try:
+        with Store.open(load_config(config).store.path) as store:
+            for _ in range(runs):
+                record_run(store, 200, code="LAG", sealer=sealer)
+                time.sleep(0.4)
+        deadline = time.monotonic() + 120
+        with psycopg.connect(url, autocommit=True) as conn:
+            while conn.execute("SELECT count(*) FROM arrivals a JOIN stations s USING "
+                               "(store_uid) WHERE s.code = 'LAG'").fetchone()[0] < runs \
+                    and time.monotonic() < deadline:
+                time.sleep(0.2)
+            rows = conn.execute("SELECT r.ended_at, a.arrived_at FROM arrivals a JOIN runs r "
+                                "ON r.store_uid = a.store_uid AND r.id = a.run_id JOIN "
+                                "stations s ON s.store_uid = a.store_uid WHERE s.code = "
+                                "'LAG'").fetchall()
+    finally:
+        watch.terminate()
+        watch.wait(30)
+    lags = [(arrived - dt.datetime.fromisoformat(ended)).total_seconds()
+            for ended, arrived in rows]
+    print(f"lag: {len(lags)} runs under sync --watch --interval 1: median "
+          f"{percentile(lags, 0.5):.2f} s, max {max(lags):.2f} s")
+    target("lab_sync_lag_p95_s", percentile(lags, 0.95), "<=", 5.0)
+
+
+def commit_latency(folder: Path, url: str, samples: int) -> None:
+    config = new_bench(folder / "lat", "LAT", url)
+    path = Path(load_config(config).store.path)
+
+    def flushes(store: Store, n: int = 150) -> list[float]:
+        ref = store.create_run("benchmark", "1", {}, {"station": {"code": "LAT"}}, {}, "b")
+        times = []
+        with store.sample_writer(ref) as writer:
+            for k in range(n):
+                writer.add([Sample(float(i), float(i), i, (0.0, 0.0, 9.81), (1.0, 2.0, 3.0))
+                            for i in range(k * 50, k * 50 + 50)])
+                t0 = time.perf_counter()
+                writer.flush()
+                times.append(time.perf_counter() - t0)
+                time.sleep(0.01)
+        store.finish_run(ref, "finished", "benchmark")
+        return times
+
+    with Store.open(path) as store:
+        record_run(store, samples, code="LAT", batch=5000)  # what the sync will read
+        alone = flushes(store)
+        syncing = threading.Thread(target=sync, args=(config,))
+        syncing.start()
+        during = flushes(store)
+        syncing.join()
+    p_alone, p_during = percentile(alone, 0.95), percentile(during, 0.95)
+    print(f"sample commit p95: {p_alone * 1e3:.2f} ms alone, {p_during * 1e3:.2f} ms while "
+          "a sync reads the journal")
+    target("lab_sync_commit_p95_ratio", p_during / p_alone, "<=", 1.5)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=50)
+    parser.add_argument("--samples", type=int, default=100_000)
+    args = parser.parse_args()
+    bin_dir = pg_bin()
+    if bin_dir is None:
+        print("no PostgreSQL server binaries (apt-get install postgresql); skipped")
+        return 0
+    with pg_server(bin_dir) as pg, tempfile.TemporaryDirectory() as tmp:
+        os.environ.pop("MAGBENCH_LAB_URL", None)
+        url = pg.new_database()
+        migrate(url)
+        folder = Path(tmp)
+        big = throughput(folder, url, args.samples)
+        faults(folder, url, pg, args.runs, big)
+        lag(folder, url)
+        commit_latency(folder, url, args.samples)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
