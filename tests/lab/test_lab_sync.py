@@ -130,22 +130,27 @@ def test_sync_watch_pushes_a_run_once_it_ends_and_stops_on_sigterm(bench) -> Non
     import signal
     import subprocess
     import sys
+    import threading
     import time
 
     watch = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync", "--watch",
                               "--interval", "0.2", "--config", str(bench["config"])],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(watch.stdout), daemon=True)
+    reader.start()
+    wanted = f"arrived {bench['uids'][3]} (sealed)\n"
     try:
         with Store.open(bench["path"]) as store:
             store.finish_run(bench["uids"][3], "finished", "done", sealer=bench["sealer"])
         deadline = time.monotonic() + 60  # a bound on a hang, not a speed figure
-        with psycopg.connect(bench["url"], autocommit=True) as conn:
-            while conn.execute("SELECT count(*) FROM arrivals").fetchone()[0] < 4:
-                assert watch.poll() is None and time.monotonic() < deadline
-                time.sleep(0.1)
+        while wanted not in lines:
+            assert watch.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
     finally:
         watch.send_signal(signal.SIGTERM)
-        out, err = watch.communicate(timeout=30)
-    assert watch.returncode == 143 and f"arrived {bench['uids'][3]} (sealed)" in out
+        watch.wait(timeout=30)
+        reader.join(timeout=30)
+    assert watch.returncode == 143
     with psycopg.connect(bench["url"]) as conn:
         assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])
