@@ -9,11 +9,12 @@
    restarted a second later) and 5 connections are cut (``pg_terminate_backend``); each
    bench retries until every run arrived.  Then: rows lost (journal rows not in the lab),
    duplicates, and runs whose chain and seal do not verify on the lab copy.
-3. Lag: ``magbench sync --watch --interval 1`` beside a bench ending a run every 0.4 s;
-   the time from a run's end to its arrival (both on this machine's clock), p95.
+3. Lag: ``magbench sync --watch --interval 1`` (once it is up) beside a bench ending a run
+   every 0.4 s; the time from a run's end to its arrival (both on this machine's clock),
+   p95.
 4. The bench's sample-commit latency: batches of 50 rows flushed through a SampleWriter
-   (what the engine does), p95 alone and while a sync reads the same journal for a run of
-   ``--samples`` samples.
+   (what the engine does), p95 alone and while ``magbench sync --once`` (a process of its
+   own, as in service) pushes a run of ``--samples`` samples from the same journal.
 
 The server comes from Debian's binaries (``tests/helpers/postgres.py``, the tests'
 harness; MAGBENCH_PG_BIN or /usr/lib/postgresql/*/bin).
@@ -166,6 +167,10 @@ def lag(folder: Path, url: str, runs: int = 20) -> None:
                               "--interval", "1", "--config", str(config)],
                              stdout=subprocess.DEVNULL, cwd=ROOT)
     try:
+        with psycopg.connect(url, autocommit=True) as conn:  # the service is up: it synced
+            while not conn.execute("SELECT count(*) FROM heartbeats h JOIN stations s USING "
+                                   "(store_uid) WHERE s.code = 'LAG'").fetchone()[0]:
+                time.sleep(0.1)
         with Store.open(load_config(config).store.path) as store:
             for _ in range(runs):
                 record_run(store, 200, code="LAG", sealer=sealer)
@@ -211,10 +216,14 @@ def commit_latency(folder: Path, url: str, samples: int) -> None:
     with Store.open(path) as store:
         record_run(store, samples, code="LAT", batch=5000)  # what the sync will read
         alone = flushes(store)
-        syncing = threading.Thread(target=sync, args=(config,))
-        syncing.start()
+        # the sync is a process of its own beside the bench, as in service
+        syncing = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync", "--once",
+                                    "--config", str(config)], stdout=subprocess.DEVNULL,
+                                   cwd=ROOT)
+        time.sleep(1.0)  # past its start-up: it is reading the journal now
         during = flushes(store)
-        syncing.join()
+        syncing.wait(120)
+        assert syncing.returncode == 0, "the sync failed"
     p_alone, p_during = percentile(alone, 0.95), percentile(during, 0.95)
     print(f"sample commit p95: {p_alone * 1e3:.2f} ms alone, {p_during * 1e3:.2f} ms while "
           "a sync reads the journal")

@@ -134,11 +134,13 @@ def block_from_certificate(store: Store, number: str) -> cb.CalBlock:
 def _block(K: np.ndarray, b: np.ndarray, serial: str, run: str, certificate: str,
            t_ref: float | None, db: Any, dk: Any) -> cb.CalBlock:
     try:
-        return cb.CalBlock(
+        block = cb.CalBlock(
             K=tuple(float(x) for x in K.reshape(9)),
             b=(float(b[0]), float(b[1]), float(b[2])), serial=serial, run_uid=run,
             certificate=certificate, t_ref_c=None if t_ref is None else float(t_ref),
             db_dT_uT_per_c=_three(db), dk_dT_per_c=_three(dk))
+        block.encode()  # a text too long for the block is refused before anything moves
+        return block
     except (cb.CalBlockError, ValueError) as exc:
         raise UserInputError(f"calibration {run}: {exc}; it cannot be loaded") from None
 
