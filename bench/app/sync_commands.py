@@ -10,6 +10,8 @@ lab holds a row that differs from the journal's or a run does not verify there.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -21,6 +23,7 @@ from bench.config import BenchConfig, load_config
 from bench.errors import LabUnreachable
 
 WATCH_INTERVAL_S = 2.0
+NICE = 10  # the bench comes first: the sync takes the CPU the bench's writer leaves
 RETRY_MAX_S = 60.0  # --watch: the longest wait between attempts while the lab is away
 
 
@@ -80,6 +83,8 @@ def _print(report: Any) -> None:
 
 def cmd_sync(args: argparse.Namespace) -> int:
     config = load_config(args.config)
+    with contextlib.suppress(OSError, AttributeError):  # not on every platform
+        os.nice(NICE)
     key = bench_key(args, config)
     if args.once:
         _print(sync_once(config, key))

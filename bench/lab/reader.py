@@ -106,8 +106,10 @@ class LabStore:
         with self.conn.cursor(row_factory=_dict_row()) as cur:
             return cur.execute(sql, {"s": self._uid, **(args or {})}).fetchall()
 
-    def _tuples(self, sql: str, args: dict[str, Any] | None = None) -> list[tuple[Any, ...]]:
-        return self.conn.execute(sql, {"s": self._uid, **(args or {})}).fetchall()
+    def _tuples(self, sql: str, args: dict[str, Any] | None = None, *,
+                binary: bool = False) -> list[tuple[Any, ...]]:
+        with self.conn.cursor(binary=binary) as cur:
+            return cur.execute(sql, {"s": self._uid, **(args or {})}).fetchall()
 
     def store_uid(self) -> str:
         return self._uid
@@ -204,7 +206,7 @@ class LabStore:
             for row in self._tuples(f"SELECT {column_list(columns)} FROM {table} WHERE "
                                     "store_uid = %(s)s AND id BETWEEN %(a)s AND %(b)s AND "
                                     f"{owner} = %(r)s ORDER BY id",
-                                    {"a": first, "b": last, "r": run_id}):
+                                    {"a": first, "b": last, "r": run_id}, binary=True):
                 yield name, row
 
     def chained_content(self, run: Any, covers: dict[str, Any]) -> str:

@@ -35,6 +35,7 @@ JOURNAL_VERSION = 4  # the journal schema the mirror is of
 ADVISORY_LOCK = 0x4D47424E  # "MGBN": the key of the migration's advisory lock
 
 PG_TYPES = {"INTEGER": "bigint", "REAL": "double precision", "TEXT": "text", "BLOB": "bytea"}
+COPY_TYPES = {"INTEGER": "int8", "REAL": "float8", "TEXT": "text", "BLOB": "bytea"}  # binary
 # a journal column that refers to another table's row (both keyed by store_uid)
 REFERENCES = {"run_id": "runs", "certificate_id": "certificates"}
 # the journal's UNIQUE constraints, per store
@@ -53,6 +54,11 @@ class Column:
     @property
     def pg_type(self) -> str:
         return PG_TYPES[self.journal_type]
+
+    @property
+    def copy_type(self) -> str:
+        """Its type's name for a binary COPY (``Copy.set_types``)."""
+        return COPY_TYPES[self.journal_type]
 
 
 @cache

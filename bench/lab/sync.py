@@ -21,6 +21,7 @@ import contextlib
 import json
 import socket
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -164,10 +165,13 @@ class Sync:
     def _chunk(self, table: str, rows: list[tuple[Any, ...]]) -> int:
         """One transaction: COPY into the temporary table, insert what is new, and compare
         the rest with what the lab holds."""
-        cols = "store_uid, " + column_list(mirror_columns()[table])
-        uid = self.station.store_uid
+        columns = mirror_columns()[table]
+        cols = "store_uid, " + column_list(columns)
+        uid = uuid.UUID(self.station.store_uid)
         with self.conn.cursor() as cur:
-            with cur.copy(f"COPY tmp_{table} ({cols}) FROM STDIN") as copy:
+            # binary: no text round trip of each float (bit-exact either way, faster so)
+            with cur.copy(f"COPY tmp_{table} ({cols}) FROM STDIN (FORMAT BINARY)") as copy:
+                copy.set_types(["uuid", *(c.copy_type for c in columns)])
                 for row in rows:
                     copy.write_row((uid, *row))
             cur.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM tmp_{table} "
