@@ -17,7 +17,9 @@
    own, as in service) pushes a run of ``--samples`` samples from the same journal.
 
 The server comes from Debian's binaries (``tests/helpers/postgres.py``, the tests'
-harness; MAGBENCH_PG_BIN or /usr/lib/postgresql/*/bin).
+harness; MAGBENCH_PG_BIN or /usr/lib/postgresql/*/bin).  In service the lab's server is
+another machine; here it shares the bench's cores, so it runs at ``--server-nice`` (19,
+like the sync itself; 0 measures it competing with the bench at equal priority).
 """
 
 from __future__ import annotations
@@ -196,56 +198,69 @@ def lag(folder: Path, url: str, runs: int = 20) -> None:
 
 
 def commit_latency(folder: Path, url: str, samples: int) -> None:
+    """Flushes of 50 rows every 10 ms before, during and after a sync of a big run from
+    the same journal; the flushes outside the sync are the baseline (before and after, so
+    that a drift in the machine's other load weighs on both alike)."""
     config = new_bench(folder / "lat", "LAT", url)
     path = Path(load_config(config).store.path)
-
-    def flushes(store: Store, n: int = 150) -> list[float]:
-        ref = store.create_run("benchmark", "1", {}, {"station": {"code": "LAT"}}, {}, "b")
-        times = []
-        with store.sample_writer(ref) as writer:
-            for k in range(n):
-                writer.add([Sample(float(i), float(i), i, (0.0, 0.0, 9.81), (1.0, 2.0, 3.0))
-                            for i in range(k * 50, k * 50 + 50)])
-                t0 = time.perf_counter()
-                writer.flush()
-                times.append(time.perf_counter() - t0)
-                time.sleep(0.01)
-        store.finish_run(ref, "finished", "benchmark")
-        return times
-
+    alone: list[float] = []
+    during: list[float] = []
     with Store.open(path) as store:
         record_run(store, samples, code="LAT", batch=5000)  # what the sync will read
-        alone = flushes(store)
-        # the sync is a process of its own beside the bench, as in service
-        syncing = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync", "--once",
-                                    "--config", str(config)], stdout=subprocess.DEVNULL,
-                                   cwd=ROOT)
-        time.sleep(1.0)  # past its start-up: it is reading the journal now
-        during = flushes(store)
-        syncing.wait(120)
-        assert syncing.returncode == 0, "the sync failed"
+        ref = store.create_run("benchmark", "1", {}, {"station": {"code": "LAT"}}, {}, "b")
+        with store.sample_writer(ref) as writer:
+            def flushes(seconds: float, into: list[float], busy: Any = None) -> None:
+                end = time.monotonic() + seconds
+                while (busy() if busy else time.monotonic() < end):
+                    k = len(alone) + len(during)
+                    writer.add([Sample(float(i), float(i), i, (0.0, 0.0, 9.81),
+                                       (1.0, 2.0, 3.0)) for i in range(k * 50, k * 50 + 50)])
+                    t0 = time.perf_counter()
+                    writer.flush()
+                    into.append(time.perf_counter() - t0)
+                    time.sleep(0.01)
+
+            flushes(3.0, alone)
+            # the sync is a process of its own beside the bench, as in service
+            syncing = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync",
+                                        "--once", "--config", str(config)],
+                                       stdout=subprocess.DEVNULL, cwd=ROOT)
+            flushes(0.0, during, busy=lambda: syncing.poll() is None)
+            flushes(3.0, alone)
+        store.finish_run(ref, "finished", "benchmark")
+    assert syncing.returncode == 0, "the sync failed"
     p_alone, p_during = percentile(alone, 0.95), percentile(during, 0.95)
-    print(f"sample commit p95: {p_alone * 1e3:.2f} ms alone, {p_during * 1e3:.2f} ms while "
-          "a sync reads the journal")
+    print(f"sample commit p95: {p_alone * 1e3:.2f} ms alone ({len(alone)} flushes), "
+          f"{p_during * 1e3:.2f} ms while a sync pushes {samples} samples from the same "
+          f"journal ({len(during)} flushes)")
     target("lab_sync_commit_p95_ratio", p_during / p_alone, "<=", 1.5)
+
+
+def renice(pg: Any, nice: int) -> None:
+    """The server's priority; its backends, forked from the postmaster, inherit it."""
+    if pg.pid is not None:
+        os.setpriority(os.PRIO_PROCESS, pg.pid, nice)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=50)
     parser.add_argument("--samples", type=int, default=100_000)
+    parser.add_argument("--server-nice", type=int, default=19)
     args = parser.parse_args()
     bin_dir = pg_bin()
     if bin_dir is None:
         print("no PostgreSQL server binaries (apt-get install postgresql); skipped")
         return 0
     with pg_server(bin_dir) as pg, tempfile.TemporaryDirectory() as tmp:
+        renice(pg, args.server_nice)
         os.environ.pop("MAGBENCH_LAB_URL", None)
         url = pg.new_database()
         migrate(url)
         folder = Path(tmp)
         big = throughput(folder, url, args.samples)
         faults(folder, url, pg, args.runs, big)
+        renice(pg, args.server_nice)  # restarted by the faults
         lag(folder, url)
         commit_latency(folder, url, args.samples)
     return 0

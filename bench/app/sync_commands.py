@@ -23,7 +23,7 @@ from bench.config import BenchConfig, load_config
 from bench.errors import LabUnreachable
 
 WATCH_INTERVAL_S = 2.0
-NICE = 10  # the bench comes first: the sync takes the CPU the bench's writer leaves
+NICE = 19  # the bench comes first: the sync takes the CPU the bench's writer leaves
 RETRY_MAX_S = 60.0  # --watch: the longest wait between attempts while the lab is away
 
 
