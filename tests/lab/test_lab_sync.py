@@ -154,3 +154,22 @@ def test_sync_watch_pushes_a_run_once_it_ends_and_stops_on_sigterm(bench) -> Non
     assert watch.returncode == 143
     with psycopg.connect(bench["url"]) as conn:
         assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])
+
+
+def test_the_heartbeat_reports_the_bench_its_journal_and_its_key(bench, capsys,
+                                                                 tmp_path) -> None:
+    from cryptography.hazmat.primitives.serialization import Encoding
+
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    cert = bench["sealer"].certificate
+    (keys / "bench.cert.pem").write_bytes(cert.public_bytes(Encoding.PEM))
+    code, _, _ = magbench(capsys, "sync", "--once", "--keys", str(keys), "--config",
+                          str(bench["config"]))
+    assert code == 0
+    with psycopg.connect(bench["url"]) as conn, Store.open(bench["path"]) as store:
+        beat = conn.execute("SELECT last_run, pending, key_serial, key_expiry, journal_head, "
+                            "bench_time FROM heartbeats").fetchone()
+        head = store.audit()[-1].id
+    assert beat[:5] == (bench["uids"][3], 0, f"{cert.serial_number:x}",
+                        cert.not_valid_after_utc.isoformat(), head)
