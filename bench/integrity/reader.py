@@ -11,8 +11,8 @@ from bench.integrity.verification import StoredChain
 
 
 class RunReader(StoredChain, Protocol):
-    """A store's runs, read only: a run, its results, checks, events and certificates, and
-    (``StoredChain``) its chain and seal."""
+    """A store's runs, read only: a run, its samples, results, checks, events and
+    certificates, and (``StoredChain``) its chain and seal."""
 
     read_only: bool
 
@@ -31,3 +31,9 @@ class RunReader(StoredChain, Protocol):
     def events(self, run: Any, kind: str | None = None) -> list[Any]: ...
 
     def certificates(self, run: Any = None) -> list[Any]: ...
+
+    def certificate(self, number: str) -> Any: ...
+
+    def samples(self, run: Any, segments: Any = None) -> Any: ...
+
+    def sample_rows(self, run: Any, segments: Any = None) -> list[Any]: ...

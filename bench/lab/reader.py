@@ -16,8 +16,11 @@ from bench.errors import UserInputError
 from bench.integrity.chain import COVERED_COLUMNS, WHOLLY_CHAINED, ChainRecord, Seal, content_digest
 from bench.integrity.verification import uncovered
 from bench.lab.schema import column_list
+from bench.ports import Sample
+from bench.reference.samples import SampleSet
 from bench.store.run_data import result_from_row
 from bench.store.runs import run_from_row
+from bench.store.samples import SAMPLE_COLUMNS, SAMPLE_SET_COLUMNS, sample_list, sample_set
 from bench.store.schema import (
     CertificateAction,
     Event,
@@ -154,6 +157,31 @@ class LabStore:
         return [r[0] for r in self._tuples(
             "SELECT segment FROM samples WHERE store_uid = %(s)s AND run_id = %(r)s AND "
             "segment IS NOT NULL GROUP BY segment ORDER BY min(id)", {"r": self._id(run)})]
+
+    def _sample_query(self, columns: str, run: Any,
+                      segments: str | Sequence[str] | None) -> list[tuple[Any, ...]]:
+        wanted = None if segments is None else \
+            [segments] if isinstance(segments, str) else list(segments)
+        return self._tuples(f"SELECT {columns} FROM samples WHERE store_uid = %(s)s AND "
+                            "run_id = %(r)s AND (%(any)s OR segment = ANY(%(seg)s)) ORDER BY id",
+                            {"r": self._id(run), "any": wanted is None, "seg": wanted or []},
+                            binary=True)
+
+    def samples(self, run: Any, segments: str | Sequence[str] | None = None) -> SampleSet:
+        """The run's samples as the journal gives them (``Store.samples``)."""
+        return sample_set(self._sample_query(SAMPLE_SET_COLUMNS, run, segments))
+
+    def sample_rows(self, run: Any, segments: str | Sequence[str] | None = None
+                    ) -> list[Sample]:
+        return sample_list(self._sample_query(SAMPLE_COLUMNS, run, segments))
+
+    def certificate(self, number: str) -> StoredCertificate:
+        rows = self._query("SELECT * FROM certificates WHERE store_uid = %(s)s AND number = "
+                           "%(n)s", {"n": number})
+        if not rows:
+            raise UserInputError(f"no certificate {number} of station {self.station.code} in "
+                                 "the lab store")
+        return self._certificate(rows[0])
 
     def _of_run(self, table: str, run: Any, extra: str = "",
                 args: dict[str, Any] | None = None) -> list[dict[str, Any]]:

@@ -68,24 +68,12 @@ class Samples(StoreFile):
 
         An optional column (temperature, axis angles) is given only if every row has it.
         """
-        rows = self._sample_query("t_device_s, gx, gy, gz, mx, my, mz, temp_c, outer_deg, "
-                                  "inner_deg, pair_bound_s", run, segments)
-        a = np.array(rows, dtype=float).reshape(len(rows), 11)
-
-        def optional(i: int) -> np.ndarray | None:
-            return None if np.isnan(a[:, i]).any() else a[:, i].copy()
-
-        return SampleSet(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy(), optional(7),
-                         optional(8), optional(9), optional(10))
+        return sample_set(self._sample_query(SAMPLE_SET_COLUMNS, run, segments))
 
     def sample_rows(self, run: RunKey, segments: str | Sequence[str] | None = None
                     ) -> list[Sample]:
         """Every stored sample of the run, in arrival order."""
-        rows = self._sample_query("t_host_s, t_device_s, seq, gx, gy, gz, mx, my, mz, temp_c, "
-                                  "flags, outer_deg, inner_deg, pair_bound_s, segment", run,
-                                  segments)
-        return [Sample(r[0], r[1], r[2], (r[3], r[4], r[5]), (r[6], r[7], r[8]), *r[9:])
-                for r in rows]
+        return sample_list(self._sample_query(SAMPLE_COLUMNS, run, segments))
 
     def segments(self, run: RunKey) -> list[str]:
         """The run's segment labels in the order they were first recorded."""
@@ -127,6 +115,31 @@ class Samples(StoreFile):
                                  f"export in its audit trail ({exc}); "
                                  f"{_space_hint(self.path)}") from None
         return len(data)
+
+
+# what ``samples`` and ``sample_rows`` read, in this order (the lab reader reads the same)
+SAMPLE_SET_COLUMNS = ("t_device_s, gx, gy, gz, mx, my, mz, temp_c, outer_deg, inner_deg, "
+                      "pair_bound_s")
+SAMPLE_COLUMNS = ("t_host_s, t_device_s, seq, gx, gy, gz, mx, my, mz, temp_c, flags, "
+                  "outer_deg, inner_deg, pair_bound_s, segment")
+
+
+def sample_set(rows: Sequence[Sequence[Any]]) -> SampleSet:
+    """A SampleSet of rows of ``SAMPLE_SET_COLUMNS``; an optional column (temperature, axis
+    angles) only if every row has it."""
+    a = np.array(rows, dtype=float).reshape(len(rows), 11)
+
+    def optional(i: int) -> np.ndarray | None:
+        return None if np.isnan(a[:, i]).any() else a[:, i].copy()
+
+    return SampleSet(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy(), optional(7),
+                     optional(8), optional(9), optional(10))
+
+
+def sample_list(rows: Sequence[Sequence[Any]]) -> list[Sample]:
+    """Samples of rows of ``SAMPLE_COLUMNS``."""
+    return [Sample(r[0], r[1], r[2], (r[3], r[4], r[5]), (r[6], r[7], r[8]), *r[9:])
+            for r in rows]
 
 
 @dataclass

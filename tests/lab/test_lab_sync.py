@@ -173,3 +173,53 @@ def test_the_heartbeat_reports_the_bench_its_journal_and_its_key(bench, capsys,
         head = store.audit()[-1].id
     assert beat[:5] == (bench["uids"][3], 0, f"{cert.serial_number:x}",
                         cert.not_valid_after_utc.isoformat(), head)
+
+
+def test_the_lab_reader_gives_the_journals_records(bench, capsys) -> None:
+    import dataclasses
+
+    import numpy as np
+
+    from bench.lab.reader import LabStore, stations
+
+    magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    with psycopg.connect(bench["url"]) as conn, Store.open(bench["path"]) as store:
+        [station] = stations(conn, "B2")
+        lab = LabStore(conn, station)
+        assert lab.store_uid() == store.store_uid()
+        for uid in bench["uids"][:3]:
+            here, there = store.get_run(uid), lab.get_run(uid)
+            assert there == here
+            a, b = store.samples(uid), lab.samples(uid, ["rest"])
+            for f in dataclasses.fields(a):
+                x, y = getattr(a, f.name), getattr(b, f.name)
+                assert (x is None and y is None) or np.array_equal(x, y)
+            assert lab.sample_rows(uid) == store.sample_rows(uid)
+            assert lab.segments(uid) == store.segments(uid) == ["rest"]
+            assert lab.events(uid) == store.events(uid)
+            assert lab.measurements(uid) == store.measurements(uid)
+            assert lab.certificates(uid) == store.certificates(uid) == []
+
+
+def test_certificates_their_files_and_actions_arrive_with_the_run_or_after_it(bench,
+                                                                            capsys) -> None:
+    from bench.lab.reader import LabStore, stations
+
+    doc = {"as_left": {"checks": [{"verdict": "pass"}]}, "note": "a certificate's content"}
+    files = {"MBL-2026-0001.pdf": b"%PDF-1.7 \x00\xff bytes", "MBL-2026-0001.dcc.xml": b"<x/>"}
+    with Store.open(bench["path"]) as store:  # before the run's first sync
+        store.add_certificate("MBL-2026-0001", bench["uids"][0], doc, files)
+    magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    with Store.open(bench["path"]) as store:  # after it: an approval, another certificate
+        store.add_certificate_action("MBL-2026-0001", "approve", None, {"by": "QM"},
+                                     {"MBL-2026-0001.signed.pdf": b"%PDF signed"}, "qm")
+        store.add_certificate("MBL-2026-0002", bench["uids"][1], doc, files)
+    code, _, _ = magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    assert code == 0
+    with psycopg.connect(bench["url"]) as conn, Store.open(bench["path"]) as store:
+        assert_lab_equals_journal(conn, bench["path"], bench["store_uid"])
+        [station] = stations(conn, "B2")
+        lab = LabStore(conn, station)
+        for number in ("MBL-2026-0001", "MBL-2026-0002"):
+            assert lab.certificate(number) == store.certificate(number)
+        assert lab.certificate("MBL-2026-0001").state == "approved"
