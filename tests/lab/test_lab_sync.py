@@ -116,13 +116,18 @@ def test_a_refused_port_is_exit_4_in_one_line(bench, capsys, tmp_path) -> None:
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    (tmp_path / "x").mkdir()
     config = write_config(tmp_path / "x", bench["path"], "B2",
-                          f"postgresql://bench@127.0.0.1:{port}/lab") \
-        if (tmp_path / "x").mkdir() is None else None
+                          f"postgresql://bench@127.0.0.1:{port}/lab")
     code, out, err = magbench(capsys, "sync", "--once", "--config", str(config))
     assert code == 4 and out == "" and err.count("\n") == 1
     assert err.startswith("magbench: lab store unreachable: cannot reach the lab store at "
                           f"postgresql://bench@127.0.0.1:{port}/lab")
+    for argv in (["runs", "--station", "all"], ["show", bench["uids"][0], "--station", "B2"]):
+        code, out, err = magbench(capsys, *argv, "--config", str(config))
+        assert code == 4 and out == "" and err.count("\n") == 1
+    code, out, _ = magbench(capsys, "runs", "--config", str(config))  # the journal: no lab
+    assert code == 0 and bench["uids"][0] in out
 
 
 @pytest.mark.subprocess
