@@ -85,9 +85,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
         if not runs:
             print("no runs yet; start one with `magbench run PROCEDURE --sim`")
             return 0
-        print(f"{'run':16} {'procedure':15} {'status':16} {'started (UTC)':20} samples")
+        w = max(16, *(len(r.uid) for r in runs))  # R-…-B2-NNNN is wider
+        print(f"{'run':{w}} {'procedure':15} {'status':16} {'started (UTC)':20} samples")
         for r in runs:
-            print(f"{r.uid:16} {r.procedure:15} {state_text(store, r):16} "
+            print(f"{r.uid:{w}} {r.procedure:15} {state_text(store, r):16} "
                   f"{r.started_at[:19]:20} {r.sample_count}")
     return 0
 
