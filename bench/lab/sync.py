@@ -28,7 +28,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from bench import __version__
-from bench.errors import LabConflict, LabUnreachable, UserInputError
+from bench.errors import LabConflict, UserInputError
 from bench.integrity.verification import verify_run
 from bench.lab.connection import lab_errors
 from bench.lab.journal import Journal
@@ -284,5 +284,4 @@ def register(conn: Any, store_uid: str, code: str, name: str) -> bool:
     return new
 
 
-__all__ = ["BenchKey", "LabUnreachable", "Sync", "SyncReport", "register",
-           "registered_station"]
+__all__ = ["BenchKey", "Sync", "SyncReport", "register", "registered_station"]
