@@ -54,3 +54,27 @@ def test_a_client_refuses_a_lab_store_without_its_schema_or_newer_or_older(pg) -
             check_version(conn)
         with pytest.raises(UserInputError, match="newer than this magbench"):
             migrate(url)
+
+
+def test_a_client_newer_than_the_lab_schema_is_told_to_migrate(lab_url, monkeypatch) -> None:
+    import bench.lab.schema as schema
+
+    monkeypatch.setattr(schema, "lab_schema_version", lambda: 2)  # a client of schema v2
+    with psycopg.connect(lab_url) as conn, pytest.raises(
+            UserInputError, match=r"^the lab store's schema is v1, older than this "
+                                  r"magbench's v2; upgrade it with `magbench lab migrate`$"):
+        check_version(conn)
+
+
+def test_two_migrations_at_once_create_the_schema_once(pg) -> None:
+    import threading
+
+    url = pg.new_database()
+    results: list[tuple[int, int]] = []
+    threads = [threading.Thread(target=lambda: results.append(migrate(url)))
+               for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(results) == [(0, 1), (1, 1)]
