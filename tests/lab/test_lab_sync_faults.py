@@ -161,6 +161,8 @@ def test_a_server_that_accepts_and_never_answers_is_given_up_on(bench, tmp_path,
     assert time.monotonic() - start < 30  # timeout_s = 3: well before any TCP timeout
     err = capsys.readouterr().err
     assert err.startswith("magbench: lab store unreachable:") and err.count("\n") == 1
+    sync_once(_cfg(bench))  # the lab's own server: nothing was lost
+    assert_whole(bench)
 
 
 def test_two_syncs_at_once_give_one_arrival_each_run(bench) -> None:
