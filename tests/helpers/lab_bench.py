@@ -49,10 +49,25 @@ def record_run(store: Store, samples: int = 50, *, code: str | None = "B2",
                               (20.0 + 1e-7 * i, -3.5, 45.25), 25.0, 0, 0.0, 90.0, 1e-4,
                               "rest"))
     store.add_event(ref, "step", "rest", {"samples": samples, "π": 3.14159})
+    store.add_result(ref, a_result())
     store.add_measurement(ref, "noise m_x", 0.01, "µT", None, 0.05, "pass")
     if end:
         store.finish_run(ref, "finished", "done", "pass", sealer=sealer)
     return ref.uid
+
+
+def a_result() -> Any:
+    """A calibration result as a solver hands it over (its K and b columns: mixed case)."""
+    import numpy as np
+
+    from bench.calibration.api import CalibrationResult
+    from bench.calibration.observability import Observability
+
+    obs = Observability(True, 12, 41.5, [], None)
+    return CalibrationResult("lm", "full", np.eye(3) * 1.0001 + 1e-5, np.array([0.5, -0.1, 3.0]),
+                             52.84, 53.83, {"field_error_rms_uT": 0.012,
+                                            "dip_error_rms_deg": 0.003}, obs, 0.25, 120, 7,
+                             np.array([3.0, 2.0, 1.5]), ["a note"])
 
 
 def write_config(folder: Path, store: Path, code: str | None, url: str,

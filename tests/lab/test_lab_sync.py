@@ -186,6 +186,7 @@ def test_the_lab_reader_gives_the_journals_records(bench, capsys) -> None:
     import numpy as np
 
     from bench.lab.reader import LabStore, stations
+    from reports.run_report import result_json
 
     magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
     with psycopg.connect(bench["url"]) as conn, Store.open(bench["path"]) as store:
@@ -203,6 +204,8 @@ def test_the_lab_reader_gives_the_journals_records(bench, capsys) -> None:
             assert lab.segments(uid) == store.segments(uid) == ["rest"]
             assert lab.events(uid) == store.events(uid)
             assert lab.measurements(uid) == store.measurements(uid)
+            assert [result_json(here, r) for r in lab.results(uid)] == \
+                [result_json(here, r) for r in store.results(uid)] != []
             assert lab.certificates(uid) == store.certificates(uid) == []
 
 
