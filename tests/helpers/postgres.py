@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 ADMIN = "magbench_admin"
+PREFIX = "mbpg"  # /tmp/mbpgXXXXXXXX: short, for the socket's path
 PORT = 5432  # on the private socket folder only: no TCP listener
 
 
@@ -40,8 +41,9 @@ class PgServer:
 
     def __init__(self, bin_dir: Path) -> None:
         self.bin = bin_dir
-        self.dir = Path(tempfile.mkdtemp(prefix="mbpg", dir="/tmp"))
+        self.dir = Path(tempfile.mkdtemp(prefix=PREFIX, dir="/tmp"))
         self.data = self.dir / "data"
+        (self.dir / "owner").write_text(str(os.getpid()))  # the test process it serves
         self._as_postgres = os.geteuid() == 0
         if self._as_postgres:
             shutil.chown(self.dir, "postgres", "postgres")
@@ -109,8 +111,29 @@ class PgServer:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
+def stop_orphans() -> None:
+    """Stop the servers of test processes that are gone (killed before their teardown):
+    by the pid in their folder, never by name."""
+    for folder in Path("/tmp").glob(f"{PREFIX}*"):
+        try:
+            owner = int((folder / "owner").read_text())
+        except (OSError, ValueError):
+            continue
+        try:
+            os.kill(owner, 0)
+            continue  # its test process still runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        orphan = PgServer.__new__(PgServer)
+        orphan.dir, orphan.data = folder, folder / "data"
+        orphan.stop()
+
+
 @contextlib.contextmanager
 def pg_server(bin_dir: Path) -> Iterator[PgServer]:
+    stop_orphans()
     server = PgServer(bin_dir)
     try:
         server.init()
