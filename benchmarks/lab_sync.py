@@ -18,13 +18,15 @@
 
 The server comes from Debian's binaries (``tests/helpers/postgres.py``, the tests'
 harness; MAGBENCH_PG_BIN or /usr/lib/postgresql/*/bin).  In service the lab's server is
-another machine; here it shares the bench's cores, so it runs at ``--server-nice`` (19,
-like the sync itself; 0 measures it competing with the bench at equal priority).
+another machine; here it shares the bench's cores, so for part 4 it runs at
+``--server-nice`` (19, like the sync itself; 0 measures it competing with the bench at
+equal priority).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import os
 import subprocess
@@ -237,9 +239,16 @@ def commit_latency(folder: Path, url: str, samples: int) -> None:
 
 
 def renice(pg: Any, nice: int) -> None:
-    """The server's priority; its backends, forked from the postmaster, inherit it."""
-    if pg.pid is not None:
-        os.setpriority(os.PRIO_PROCESS, pg.pid, nice)
+    """The server's priority; its backends, forked from the postmaster, inherit it.  pg_ctl
+    starts it in a session of its own, and with the kernel's autogroups a nice value counts
+    only inside its session's group: the group's own nice is set too."""
+    if pg.pid is None:
+        return
+    os.setpriority(os.PRIO_PROCESS, pg.pid, nice)
+    group = Path(f"/proc/{pg.pid}/autogroup")
+    if group.exists():
+        with contextlib.suppress(OSError):
+            group.write_text(str(nice))
 
 
 def main() -> int:
@@ -253,15 +262,14 @@ def main() -> int:
         print("no PostgreSQL server binaries (apt-get install postgresql); skipped")
         return 0
     with pg_server(bin_dir) as pg, tempfile.TemporaryDirectory() as tmp:
-        renice(pg, args.server_nice)
         os.environ.pop("MAGBENCH_LAB_URL", None)
         url = pg.new_database()
         migrate(url)
         folder = Path(tmp)
         big = throughput(folder, url, args.samples)
         faults(folder, url, pg, args.runs, big)
-        renice(pg, args.server_nice)  # restarted by the faults
         lag(folder, url)
+        renice(pg, args.server_nice)  # only here: the bench's PC does not run the lab's server
         commit_latency(folder, url, args.samples)
     return 0
 
