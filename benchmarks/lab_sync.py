@@ -14,7 +14,8 @@
    p95.
 4. The bench's sample-commit latency: batches of 50 rows flushed through a SampleWriter
    (what the engine does), p95 alone and while ``magbench sync --once`` (a process of its
-   own, as in service) pushes a run of ``--samples`` samples from the same journal.
+   own, as in service) pushes a run of ``--samples`` samples from the same journal, three
+   times (each into a fresh lab database), alternating with the bench alone.
 
 The server comes from Debian's binaries (``tests/helpers/postgres.py``, the tests'
 harness; MAGBENCH_PG_BIN or /usr/lib/postgresql/*/bin).  In service the lab's server is
@@ -199,21 +200,20 @@ def lag(folder: Path, url: str, runs: int = 20) -> None:
     target("lab_sync_lag_p95_s", percentile(lags, 0.95), "<=", 5.0)
 
 
-def commit_latency(folder: Path, url: str, samples: int) -> None:
-    """Flushes of 50 rows every 10 ms before, during and after a sync of a big run from
-    the same journal; the flushes outside the sync are the baseline (before and after, so
-    that a drift in the machine's other load weighs on both alike)."""
-    config = new_bench(folder / "lat", "LAT", url)
-    path = Path(load_config(config).store.path)
+def commit_latency(folder: Path, pg: Any, samples: int, rounds: int = 3) -> None:
+    """Flushes of 50 rows every 10 ms, alone and while a sync pushes the same journal (a
+    run of ``samples`` samples) into a fresh lab database, alternating ``rounds`` times so
+    that a drift in the machine's other load weighs on both alike."""
+    path = folder / "lat" / "LAT.sqlite"
+    path.parent.mkdir(parents=True, exist_ok=True)
     alone: list[float] = []
     during: list[float] = []
     with Store.open(path) as store:
-        record_run(store, samples, code="LAT", batch=5000)  # what the sync will read
+        record_run(store, samples, code="LAT", batch=5000)  # what each sync pushes
         ref = store.create_run("benchmark", "1", {}, {"station": {"code": "LAT"}}, {}, "b")
         with store.sample_writer(ref) as writer:
-            def flushes(seconds: float, into: list[float], busy: Any = None) -> None:
-                end = time.monotonic() + seconds
-                while (busy() if busy else time.monotonic() < end):
+            def flushes(into: list[float], busy: Any) -> None:
+                while busy():
                     k = len(alone) + len(during)
                     writer.add([Sample(float(i), float(i), i, (0.0, 0.0, 9.81),
                                        (1.0, 2.0, 3.0)) for i in range(k * 50, k * 50 + 50)])
@@ -222,19 +222,28 @@ def commit_latency(folder: Path, url: str, samples: int) -> None:
                     into.append(time.perf_counter() - t0)
                     time.sleep(0.01)
 
-            flushes(3.0, alone)
-            # the sync is a process of its own beside the bench, as in service
-            syncing = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync",
-                                        "--once", "--config", str(config)],
-                                       stdout=subprocess.DEVNULL, cwd=ROOT)
-            flushes(0.0, during, busy=lambda: syncing.poll() is None)
-            flushes(3.0, alone)
+            def for_s(seconds: float) -> Any:
+                end = time.monotonic() + seconds
+                return lambda: time.monotonic() < end
+
+            for n in range(rounds):
+                url = pg.new_database()
+                migrate(url)
+                config = write_config(path.parent, path, "LAT", url, name=f"round {n}")
+                assert cli.main(["lab", "register", "--config", str(config)]) == 0
+                flushes(alone, for_s(2.0))
+                # the sync is a process of its own beside the bench, as in service
+                syncing = subprocess.Popen([sys.executable, "-m", "bench.app.cli", "sync",
+                                            "--once", "--config", str(config)],
+                                           stdout=subprocess.DEVNULL, cwd=ROOT)
+                flushes(during, lambda: syncing.poll() is None)  # noqa: B023 (called here)
+                assert syncing.returncode == 0, "the sync failed"
+            flushes(alone, for_s(2.0))
         store.finish_run(ref, "finished", "benchmark")
-    assert syncing.returncode == 0, "the sync failed"
     p_alone, p_during = percentile(alone, 0.95), percentile(during, 0.95)
     print(f"sample commit p95: {p_alone * 1e3:.2f} ms alone ({len(alone)} flushes), "
           f"{p_during * 1e3:.2f} ms while a sync pushes {samples} samples from the same "
-          f"journal ({len(during)} flushes)")
+          f"journal ({len(during)} flushes, {rounds} syncs)")
     target("lab_sync_commit_p95_ratio", p_during / p_alone, "<=", 1.5)
 
 
@@ -270,7 +279,7 @@ def main() -> int:
         faults(folder, url, pg, args.runs, big)
         lag(folder, url)
         renice(pg, args.server_nice)  # only here: the bench's PC does not run the lab's server
-        commit_latency(folder, url, args.samples)
+        commit_latency(folder, pg, args.samples)
     return 0
 
 
