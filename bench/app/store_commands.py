@@ -26,13 +26,19 @@ def add_parsers(sub: a.Subparsers) -> None:
     runs.add_argument("--limit", type=int, default=20)
     runs.add_argument("--json", action="store_true",
                       help="print the runs as JSON (schema in the README)")
+    runs.add_argument("--station", metavar="CODE",
+                      help="read the lab store instead: `all` stations' runs or one's (B2)")
     runs.set_defaults(func=cmd_runs)
 
     show = sub.add_parser("show", help="show one run: record, results, checks, events")
-    show.add_argument("run", metavar="RUN", help="run id or uid (R-YYYYMMDD-NNNN)")
+    show.add_argument("run", metavar="RUN",
+                      help="run id or uid (R-YYYYMMDD-NNNN, R-YYYYMMDD-B2-NNNN)")
     show.add_argument("--config", type=Path, metavar="FILE")
     show.add_argument("--json", action="store_true",
                       help="print run, results, measurements and events as JSON")
+    show.add_argument("--station", metavar="CODE",
+                      help="read the lab store instead: the run of station CODE (or `all`: "
+                           "the code comes from the uid, R-…-B2-NNNN or B2:R-…)")
     show.add_argument("--keys", type=Path, metavar="DIR",
                       help="the keys folder whose lab CA checks the run's seal (default: "
                            "keys/ beside the store)")
@@ -67,6 +73,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
     if args.limit < 1:
         raise UserInputError(f"--limit must be ≥ 1 (got {args.limit}): the number of newest "
                              "runs to list")
+    if args.station is not None:
+        from bench.app.lab_commands import cmd_lab_runs
+
+        return cmd_lab_runs(args)
     with _store(args.config) as store:
         if args.json:
             print(to_json_text(runs_document(store, args.limit)))
@@ -75,9 +85,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
         if not runs:
             print("no runs yet; start one with `magbench run PROCEDURE --sim`")
             return 0
-        print(f"{'run':16} {'procedure':15} {'status':16} {'started (UTC)':20} samples")
+        w = max(16, *(len(r.uid) for r in runs))  # R-…-B2-NNNN is wider
+        print(f"{'run':{w}} {'procedure':15} {'status':16} {'started (UTC)':20} samples")
         for r in runs:
-            print(f"{r.uid:16} {r.procedure:15} {state_text(store, r):16} "
+            print(f"{r.uid:{w}} {r.procedure:15} {state_text(store, r):16} "
                   f"{r.started_at[:19]:20} {r.sample_count}")
     return 0
 
@@ -85,6 +96,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from reports.run_report import format_run, show_document, to_json_text
 
+    if args.station is not None:
+        from bench.app.lab_commands import cmd_lab_show
+
+        return cmd_lab_show(args)
     config = load_config(args.config)
     with _store(args.config, config) as store:
         integrity = verify_run(store, args.run, lab_trust(args, config))

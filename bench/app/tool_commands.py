@@ -27,7 +27,7 @@ from bench.app.key_commands import add_bench_key_options, bench_sealer, keys_fol
 from bench.app.runner import EXIT_FAILED, execute_on, seal_line
 from bench.certification.builder import applied_run, refuse_uncertifiable
 from bench.certification.model import Certificate
-from bench.config import load_config
+from bench.config import RUN_UID_PATTERN, load_config
 from bench.errors import UserInputError
 from bench.run.calibrations import CALIBRATION_PROCEDURE, TOOL_LOAD, auto_result
 from bench.run.engine import RunSummary
@@ -39,7 +39,7 @@ from drivers import sensor_frames as sf
 from drivers import sensor_loader as loader
 from drivers.sensor_sub import SensorSub
 
-_RUN_UID = re.compile(r"^(R-\d{8}-\d{4}|\d+)$")
+_RUN_UID = re.compile(rf"^({RUN_UID_PATTERN}|\d+)$", re.IGNORECASE)
 
 
 def add_parsers(sub: Subparsers) -> None:
@@ -136,11 +136,13 @@ def block_from_certificate(store: Store, number: str) -> cb.CalBlock:
 def _block(K: np.ndarray, b: np.ndarray, serial: str, run: str, certificate: str,
            t_ref: float | None, db: Any, dk: Any) -> cb.CalBlock:
     try:
-        return cb.CalBlock(
+        block = cb.CalBlock(
             K=tuple(float(x) for x in K.reshape(9)),
             b=(float(b[0]), float(b[1]), float(b[2])), serial=serial, run_uid=run,
             certificate=certificate, t_ref_c=None if t_ref is None else float(t_ref),
             db_dT_uT_per_c=_three(db), dk_dT_per_c=_three(dk))
+        block.encode()  # a text too long for the block is refused before anything moves
+        return block
     except (cb.CalBlockError, ValueError) as exc:
         raise UserInputError(f"calibration {run}: {exc}; it cannot be loaded") from None
 

@@ -39,17 +39,25 @@ class Runs(StoreFile):
 
     def create_run(self, procedure: str, version: str, parameters: dict[str, Any],
                    bench_config: dict[str, Any], devices: dict[str, Any],
-                   operator: str, station: str | None = None) -> RunRef:
-        """Record the start of a run (status 'running', this process and host)."""
+                   operator: str, station: str | None = None,
+                   station_code: str | None = None) -> RunRef:
+        """Record the start of a run (status 'running', this process and host).
+
+        Its uid is ``R-YYYYMMDD-NNNN`` (UTC date, counted per day), or with a station code
+        (``station_code``, else ``[station] code`` of ``bench_config``)
+        ``R-YYYYMMDD-B2-NNNN``, counted per day and code."""
+        code = station_code or (bench_config.get("station") or {}).get("code")
         pid, stat = os.getpid(), _proc_stat(os.getpid())
         record = (procedure, str(version), _json(parameters), _json(bench_config),
                   _json(devices), operator, __version__, pid, socket.gethostname(),
                   None if stat is None else stat[1])
         with self._tx() as conn:
             started = _now()
-            prefix = f"R-{started[:10].replace('-', '')}-"
-            last = conn.execute("SELECT uid FROM runs WHERE uid LIKE ? ORDER BY length(uid) "
-                                "DESC, uid DESC LIMIT 1", (prefix + "%",)).fetchone()
+            prefix = f"R-{started[:10].replace('-', '')}-{code + '-' if code else ''}"
+            # the day's uids of this form only: R-…-NNNN and R-…-B2-NNNN count apart
+            last = conn.execute("SELECT uid FROM runs WHERE uid GLOB ? AND substr(uid, ?) "
+                                "NOT GLOB '*[^0-9]*' ORDER BY length(uid) DESC, uid DESC "
+                                "LIMIT 1", (prefix + "[0-9]*", len(prefix) + 1)).fetchone()
             uid = f"{prefix}{int(last[0][len(prefix):]) + 1 if last else 1:04d}"
             cur = conn.execute(
                 "INSERT INTO runs (uid, procedure, procedure_version, parameters, bench_config,"
@@ -155,14 +163,14 @@ class Runs(StoreFile):
             rows = self._query(self._RUN_SQL + " WHERE r.uid = ?", (key,))
         if not rows:
             raise UserInputError(f"no run {key}; `magbench runs` lists them")
-        return _run(rows[0])
+        return run_from_row(rows[0])
 
     def list_runs(self, limit: int = 50) -> list[Run]:
         """The newest ``limit`` (≥ 1) runs, newest first, with their sample counts."""
         if limit < 1:  # SQLite reads LIMIT -1 as "no limit"
             raise ValueError(f"limit must be at least 1, not {limit}")
-        return [_run(r) for r in self._query(self._RUN_SQL + " ORDER BY r.id DESC LIMIT ?",
-                                             (limit,))]
+        return [run_from_row(r) for r in self._query(
+            self._RUN_SQL + " ORDER BY r.id DESC LIMIT ?", (limit,))]
 
     def latest_run(self, procedure: str | None = None, status: str | None = None,
                    sensor_serial: str | None = None) -> Run | None:
@@ -174,7 +182,7 @@ class Runs(StoreFile):
                            "(?2 IS NULL OR r.status = ?2) AND (?3 IS NULL OR "
                            "json_extract(r.devices, '$.sensor.serial') = ?3) "
                            "ORDER BY r.id DESC LIMIT 1", (procedure, status, sensor_serial))
-        return _run(rows[0]) if rows else None
+        return run_from_row(rows[0]) if rows else None
 
     def _ref(self, run: RunKey) -> RunRef:
         if isinstance(run, RunRef):
@@ -184,7 +192,8 @@ class Runs(StoreFile):
         return self.get_run(run).ref
 
 
-def _run(r: sqlite3.Row) -> Run:
+def run_from_row(r: Any) -> Run:
+    """A runs row with its ``sample_count`` (any mapping: the journal's, or the lab's)."""
     return Run(r["id"], r["uid"], r["procedure"], r["procedure_version"],
                json.loads(r["parameters"]), json.loads(r["bench_config"]),
                json.loads(r["devices"]), r["operator"], r["software_version"], r["status"],
