@@ -16,6 +16,7 @@ from cryptography.x509.oid import NameOID
 
 from bench.integrity.keys import KeySigner
 from bench.lab.schema import column_list, mirror_columns
+from bench.outcomes import Measurement, Verdict
 from bench.ports import Sample
 from bench.store import Store
 
@@ -50,7 +51,8 @@ def record_run(store: Store, samples: int = 50, *, code: str | None = "B2",
                               "rest"))
     store.add_event(ref, "step", "rest", {"samples": samples, "π": 3.14159})
     store.add_result(ref, a_result())
-    store.add_measurement(ref, "noise m_x", 0.01, "µT", None, 0.05, "pass")
+    store.add_measurement(ref, Measurement("noise m_x", 0.01, "µT", None, 0.05,
+                                           Verdict("pass"), None))
     if end:
         store.finish_run(ref, "finished", "done", "pass", sealer=sealer)
     return ref.uid
