@@ -15,6 +15,7 @@ rendered or signed, not when the command line is built.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime as dt
 import hashlib
@@ -24,6 +25,7 @@ from typing import Any
 
 from bench.app.arguments import Subparsers, date, lazy
 from bench.app.key_commands import KEY_ENV, lab_keys, lab_trust, read_passphrase
+from bench.app.lab_certificates import bench_book, lab_configured, office_book
 from bench.certification.builder import build_certificate, certificate_runs, run_integrity, today
 from bench.certification.model import (
     CERTIFICATE_SCHEMA_VERSION,
@@ -159,7 +161,7 @@ def issue(store: Store, config: BenchConfig, run: str, *, customer: str,
     if not customer.strip():
         raise UserInputError("--customer: give the customer's name and address")
     _check_out(out)
-    issued = issued or today()
+    issued = issued or store_today(store)
     prefix = config.laboratory.certificate_prefix
     number = store.next_certificate_number(prefix, int(issued[:4]))
     cert, budget = build_certificate(store, config, run, number=number, customer=customer,
@@ -177,7 +179,7 @@ def amend(store: Store, number: str, *, reason: str, out: Path,
     old = store.certificate(number)
     _refuse_unless(old, ("draft", "approved"), "amended")
     _check_out(out)
-    issued = issued or today()
+    issued = issued or store_today(store)
     cert = Certificate.from_dict(old.document)
     prefix = old.number.rsplit("-", 2)[0]  # the amendment keeps the original's series
     cert = dataclasses.replace(
@@ -225,7 +227,7 @@ def approve(store: Store, keys: KeyStore, number: str, approver: str, *, out: Pa
                                 else "") + "; only sealed runs can be approved")
     _check_out(out)
     signer = keys.approver_signer(person.name, passphrase())
-    at = (now or dt.datetime.now(dt.UTC)).replace(microsecond=0)
+    at = (now or store_now(store)).replace(microsecond=0)
     approved = dataclasses.replace(cert, approval=Approval(person.name, person.role,
                                                            at.isoformat()))
     pdf, dcc = certificate_files(approved, runs)
@@ -256,29 +258,43 @@ def approve(store: Store, keys: KeyStore, number: str, approver: str, *, out: Pa
 
 
 # --- helpers -----------------------------------------------------------------------------
+def store_today(store: Any) -> str:
+    """The issue date: the lab server's date where the store is the lab's, else this PC's."""
+    server_today = getattr(store, "server_today", None)
+    return server_today() if server_today is not None else today()
+
+
+def store_now(store: Any) -> dt.datetime:
+    """The approval time: the lab server's clock where the store is the lab's."""
+    server_now = getattr(store, "server_now", None)
+    return server_now() if server_now is not None else dt.datetime.now(dt.UTC)
+
+
 def _record(store: Store, cert: Certificate, budget_doc: dict, out: Path, runs: Any, *,
             replaces: str | None = None, reason: str | None = None
             ) -> tuple[Certificate, dict[str, Path]]:
-    """Render, record and write under the next free number (retried if taken meanwhile)."""
+    """Render, record and write under the next free number: read, rendered and recorded
+    under the store's numbering (the lab's lock per series), retried if taken meanwhile."""
     prefix, year = cert.number.rsplit("-", 2)[0], int(cert.issued[:4])
-    for _ in range(NUMBER_ATTEMPTS):
-        files = render(cert, budget_doc, runs)
-        taken = [out / name for name in files if (out / name).exists()]
-        if taken:
-            raise UserInputError(f"{taken[0]} exists; choose another --out folder")
-        parts = _write_parts(out, files)
-        try:
-            store.add_certificate(cert.number, cert.as_left.run, cert.to_dict(), files,
-                                  replaces=replaces, reason=reason)
-        except CertificateNumberTaken:
-            _remove(parts)
+    with store.numbering(prefix, year):
+        for _ in range(NUMBER_ATTEMPTS):
             cert = dataclasses.replace(cert,
                                        number=store.next_certificate_number(prefix, year))
-            continue
-        except BaseException:
-            _remove(parts)
-            raise
-        return cert, {name: part.replace(out / name) for name, part in parts.items()}
+            files = render(cert, budget_doc, runs)
+            taken = [out / name for name in files if (out / name).exists()]
+            if taken:
+                raise UserInputError(f"{taken[0]} exists; choose another --out folder")
+            parts = _write_parts(out, files)
+            try:
+                store.add_certificate(cert.number, cert.as_left.run, cert.to_dict(), files,
+                                      replaces=replaces, reason=reason)
+            except CertificateNumberTaken:
+                _remove(parts)
+                continue
+            except BaseException:
+                _remove(parts)
+                raise
+            return cert, {name: part.replace(out / name) for name, part in parts.items()}
     raise UserInputError("could not get a certificate number: other processes keep taking "
                          "them; try again")
 
@@ -355,6 +371,22 @@ def _remove(parts: dict[str, Path]) -> None:
 
 
 # --- the commands ------------------------------------------------------------------------
+def _issuing_store(config: BenchConfig, run: str) -> contextlib.AbstractContextManager[Any]:
+    """The lab store (this bench synced first) where there is one, else the bench's."""
+    if lab_configured(config):
+        return bench_book(config, run)
+    return Store.open(config.store.path)
+
+
+def certificate_store(config: BenchConfig, number: str
+                      ) -> contextlib.AbstractContextManager[Any]:
+    """The store that holds certificate ``number``: the lab's where there is one (from any
+    PC: the office's too), else the bench's."""
+    if lab_configured(config):
+        return office_book(config, number)
+    return Store.open(config.store.path)
+
+
 def _verdict_text(cert: Certificate) -> str:
     return {"pass": "conforms", "fail": "does NOT conform",
             "undecided": "conformity undecided"}[cert.as_left.verdict]
@@ -367,7 +399,7 @@ def _print_files(paths: dict[str, Path]) -> None:
 
 def cmd_issue(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    with Store.open(config.store.path) as store:
+    with _issuing_store(config, args.run) as store:
         cert, paths = issue(store, config, args.run, customer=args.customer,
                             received=args.received, as_found=args.as_found, out=args.out,
                             trust=lab_trust(args, config))
@@ -382,7 +414,7 @@ def cmd_issue(args: argparse.Namespace) -> int:
 def cmd_approve(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     keys = lab_keys(args, config, "approvers need the lab's keys (`magbench keys init`)")
-    with Store.open(config.store.path) as store:
+    with certificate_store(config, args.number) as store:
         cert, paths = approve(
             store, keys, args.number, args.approver, out=args.out,
             passphrase=lambda: read_passphrase(args.passphrase_file, KEY_ENV,
@@ -397,7 +429,7 @@ def cmd_approve(args: argparse.Namespace) -> int:
 
 def cmd_amend(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    with Store.open(config.store.path) as store:
+    with certificate_store(config, args.number) as store:
         cert, paths = amend(store, args.number, reason=args.reason, out=args.out,
                             customer=args.customer, received=args.received,
                             trust=lab_trust(args, config))
@@ -409,7 +441,7 @@ def cmd_amend(args: argparse.Namespace) -> int:
 
 def cmd_withdraw(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    with Store.open(config.store.path) as store:
+    with certificate_store(config, args.number) as store:
         cert = withdraw(store, args.number, reason=args.reason)
     print(f"certificate {cert.number} withdrawn: {_reason_of(cert, 'withdraw')}; tell the "
           "customer, and verify will report it withdrawn")

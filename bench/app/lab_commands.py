@@ -124,7 +124,8 @@ class _LabRun:
 def cmd_lab_show(args: argparse.Namespace) -> int:
     from bench.app.key_commands import lab_trust
     from bench.integrity.verification import verify_run
-    from bench.lab.reader import LabStore, lab_uid, split_run_key, stations
+    from bench.lab.certificates import LabBook
+    from bench.lab.reader import lab_uid, split_run_key, stations
     from reports.run_report import format_run, show_document, to_json_text
 
     config = load_config(args.config)
@@ -136,14 +137,18 @@ def cmd_lab_show(args: argparse.Namespace) -> int:
     if code is None:
         raise UserInputError(f"run {args.run}: say whose it is, B2:{key} or --station B2 "
                              "(an uid without a station code is only unique on its bench)")
-    with lab_connection(config) as (conn, _):
+    with lab_connection(config) as (conn, url):
         [station] = stations(conn, code)
-        store = LabStore(conn, station)
+        store = LabBook(conn, station, url, "show")  # its lab-numbered certificates too
         integrity = verify_run(store, key, lab_trust(args, config))
         if args.json:
             doc = show_document(store, key, integrity)
             doc["run"].update(station_code=station.code, store_uid=station.store_uid,
                               synced=True, lab_uid=lab_uid(station.code, doc["run"]["uid"]))
+            for entry, cert in zip(doc["certificates"], store.certificates(key), strict=True):
+                # a legacy number (the bench's own, before the lab) is unique only with
+                # its station
+                entry.update(station_code=station.code, numbered_by=store.numbered_by(cert))
             print(to_json_text(doc))
         else:
             text = format_run(store, key, integrity)

@@ -151,9 +151,72 @@ def _v1() -> LabMigration:
     ))
 
 
+def _lab_certificates() -> LabMigration:
+    """The lab's own certificates (issue 25): numbered by the lab store, lab-wide, under an
+    advisory lock per (prefix, year); the prefix the lab issues under; each action with the
+    database user beside the approver.  Self-contained (it refers only to v1's tables), so
+    that it can be ordered among the other steps of its time."""
+    return LabMigration(2, "lab-numbered certificates, their files, actions and audit", (
+        """CREATE TABLE lab_settings (
+            name text PRIMARY KEY,
+            value text NOT NULL,
+            set_at timestamptz NOT NULL DEFAULT now(),
+            set_by text NOT NULL DEFAULT current_user
+        )""",
+        """CREATE TABLE lab_certificates (
+            id bigserial PRIMARY KEY,
+            number text NOT NULL UNIQUE,
+            prefix text NOT NULL,
+            year integer NOT NULL,
+            seq integer NOT NULL CHECK (seq > 0),
+            store_uid uuid NOT NULL REFERENCES stations(store_uid),
+            run_id bigint NOT NULL,
+            issued_at text NOT NULL,            -- the server's clock, UTC (ISO 8601)
+            issued_by text NOT NULL,            -- the bench's operator or the office user
+            db_user text NOT NULL DEFAULT current_user,
+            bench_time text,                    -- the issuing PC's clock, UTC
+            clock_offset_s double precision,    -- that clock minus the server's
+            document text NOT NULL,
+            replaces text,                      -- the number an amendment replaces
+            UNIQUE (prefix, year, seq),
+            FOREIGN KEY (store_uid, run_id) REFERENCES arrivals (store_uid, run_id)
+        )""",
+        """CREATE TABLE lab_certificate_files (
+            id bigserial PRIMARY KEY,
+            certificate_id bigint NOT NULL REFERENCES lab_certificates(id),
+            name text NOT NULL,
+            sha256 text NOT NULL,
+            content bytea NOT NULL,
+            UNIQUE (certificate_id, name)
+        )""",
+        """CREATE TABLE lab_certificate_actions (
+            id bigserial PRIMARY KEY,
+            certificate_id bigint NOT NULL REFERENCES lab_certificates(id),
+            action text NOT NULL CHECK (action IN ('approve', 'amend', 'withdraw')),
+            t text NOT NULL,                    -- the server's clock, UTC (ISO 8601)
+            actor text NOT NULL,                -- the approver (or the user) named
+            db_user text NOT NULL DEFAULT current_user,
+            reason text,
+            data text,
+            UNIQUE (certificate_id, action)
+        )""",
+        """CREATE TABLE lab_audit (
+            id bigserial PRIMARY KEY,
+            t timestamptz NOT NULL DEFAULT now(),
+            action text NOT NULL,
+            actor text NOT NULL,
+            db_user text NOT NULL DEFAULT current_user,
+            store_uid uuid,
+            run_id bigint,
+            data text
+        )""",
+        "CREATE INDEX certificates_series ON certificates (prefix, year)",
+    ))
+
+
 @cache
 def migrations() -> tuple[LabMigration, ...]:
-    return (_v1(),)
+    return (_v1(), _lab_certificates())
 
 
 def lab_schema_version() -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import sqlite3
 from typing import TYPE_CHECKING, Any
@@ -20,6 +21,11 @@ from bench.store.files import RunKey, StoreFile, _json, _json_or_null, _load, _n
 
 class Certificates(StoreFile):
     """Certificates and their actions."""
+
+    def numbering(self, prefix: str, year: int) -> contextlib.AbstractContextManager[None]:
+        """Nothing to hold here: UNIQUE(prefix, year, seq) and the caller's retry number a
+        bench's own certificates (the lab store holds a lock per series instead)."""
+        return contextlib.nullcontext()
 
     def next_certificate_number(self, prefix: str, year: int) -> str:
         """The number the next certificate of ``prefix`` in ``year`` would get."""
