@@ -25,6 +25,8 @@ from pypdf import PdfReader
 
 from bench.app.certificate_commands import APPROVED, integrity_name, replaced_by
 from bench.app.key_commands import lab_keys
+from bench.app.lab_certificates import lab_configured
+from bench.app.lab_commands import lab_connection
 from bench.certification.model import INTEGRITY_SCHEMA_VERSION
 from bench.config import load_config
 from bench.errors import UserInputError
@@ -91,8 +93,13 @@ def read_pdf(path: Path) -> bytes:
     return data
 
 
-def verify_certificate(path: Path, keys: KeyStore, store: Store | None) -> Verification:
-    """All checks of one certificate PDF (``store`` None: there is no store to check)."""
+NO_STORE = "no store to check the runs against; give --config with the lab's store"
+
+
+def verify_certificate(path: Path, keys: KeyStore, store: Store | None,
+                       no_store: str = NO_STORE) -> Verification:
+    """All checks of one certificate PDF (``store`` None: there is no store to check, for
+    the reason ``no_store`` gives)."""
     data = read_pdf(path)
     result = Verification(path)
     ca = keys.ca_certificate()
@@ -108,8 +115,7 @@ def verify_certificate(path: Path, keys: KeyStore, store: Store | None) -> Verif
         return result
     result.number = record["certificate"]
     if store is None:
-        result.missing("no store to check the runs against; give --config with the lab's "
-                       "store")
+        result.missing(no_store)
         return result
     _check_store(result, store, record, hashlib.sha256(data).hexdigest(), keys)
     return result
@@ -199,12 +205,31 @@ def _check_run(result: Verification, store: Store, run: dict[str, Any],
                   "records)")
 
 
+def _verify_in_lab(pdf: Path, data: bytes, keys: KeyStore, config: Any) -> Verification:
+    """Against the lab store: the certificate's station found by its number (any PC)."""
+    from bench.lab.certificates import LabBook, station_of_certificate
+
+    record = _integrity_record(data, Verification(pdf))
+    if record is None:
+        return verify_certificate(pdf, keys, None)
+    number = record["certificate"]
+    with lab_connection(config) as (conn, url):
+        try:
+            station = station_of_certificate(conn, number)
+        except UserInputError:
+            return verify_certificate(pdf, keys, None, f"store: no certificate {number} "
+                                      "numbered by the lab store")
+        return verify_certificate(pdf, keys, LabBook(conn, station, url, "verify"))
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     keys = lab_keys(args, config, "verify needs the lab's ca.cert.pem and ca.crl.pem")
-    read_pdf(args.pdf)  # bad input before any store is opened
+    data = read_pdf(args.pdf)  # bad input before any store is opened
     path = Path(config.store.path)
-    if not path.exists():
+    if lab_configured(config):
+        result = _verify_in_lab(args.pdf, data, keys, config)
+    elif not path.exists():
         result = verify_certificate(args.pdf, keys, None)
     else:
         with Store.open_reader(path) as store:

@@ -24,6 +24,7 @@ import numpy as np
 from bench.app.arguments import Subparsers
 from bench.app.bench_factory import connected_sensor, maybe_simulated, open_bench
 from bench.app.key_commands import add_bench_key_options, bench_sealer, keys_folder
+from bench.app.lab_certificates import lab_configured, office_book
 from bench.app.runner import EXIT_FAILED, execute_on, seal_line
 from bench.certification.builder import applied_run, refuse_uncertifiable
 from bench.certification.model import Certificate
@@ -88,6 +89,15 @@ def block_from_source(store: Store, source: str) -> cb.CalBlock:
     if _RUN_UID.match(source):
         return block_from_run(store, source)
     return block_from_certificate(store, source)
+
+
+def _configured_block(store: Store, config: Any, source: str) -> cb.CalBlock:
+    """A certificate's block from the lab store where there is one (the lab numbers the
+    certificates), else ``block_from_source`` on the bench's store."""
+    if not _RUN_UID.match(source) and lab_configured(config):
+        with office_book(config, source) as book:
+            return block_from_certificate(book, source)
+    return block_from_source(store, source)
 
 
 def block_from_run(store: Store, key: str, certificate: str = "") -> cb.CalBlock:
@@ -202,7 +212,7 @@ def cmd_load(args: argparse.Namespace) -> int:
     scenario = _scenario(args)
     sealer = bench_sealer(args, config)
     with Store.open(config.store.path) as store:
-        block = block_from_source(store, args.source)
+        block = _configured_block(store, config, args.source)
         with open_bench(config, sim=args.sim, lockstep=args.sim, scenario=scenario) as bench:
             summary = load_into(bench, store, block, args.source, args.operator,
                                 sealer=sealer)

@@ -146,3 +146,94 @@ def test_the_servers_date_is_used_and_the_benchs_offset_recorded(
     assert bench_time[:10] == (server_today + dt.timedelta(days=days)).isoformat()
     assert f'"issued": "{server_today.isoformat()}"' in document
     assert number.startswith(f"TCL-{server_today.year}-")
+
+
+def office_config(folder: Path, url: str) -> Path:
+    """An office PC's configuration: only the lab's URL (its keys come with --keys)."""
+    path = folder / "office.toml"
+    path.write_text(f'[lab]\nurl = "{url}"\ntimeout_s = 3\n', encoding="utf-8")
+    return path
+
+
+def test_an_office_pc_approves_a_benchs_draft_and_verify_passes_there_and_on_the_bench(
+        lab, lab_url, tmp_path, capsys) -> None:  # noqa: F811
+    from helpers.approval_lab import ADA, ADA_PW, TESTER_PW
+
+    bench = join_bench(lab, tmp_path / "B1", "B1", lab_url)
+    assert cli.main(issue_args(lab, bench, tmp_path / "B1" / "out")) == 0
+    [(number, _, _)] = lab_numbers(lab_url)
+    office, keys = office_config(tmp_path, lab_url), str(lab["keys"].folder)
+    out = tmp_path / "office-out"
+    out.mkdir()
+    secret = tmp_path / "pw"
+
+    def approve(who: str, pw: str) -> int:
+        secret.write_text(pw)
+        return cli.main(["certificate", "approve", number, "--approver", who,
+                         "--passphrase-file", str(secret), "--keys", keys, "--config",
+                         str(office), "--out", str(out)])
+
+    capsys.readouterr()
+    assert approve("tester", TESTER_PW) == 2  # the runs' operator: the rule holds here too
+    assert "cannot approve it" in capsys.readouterr().err
+    assert approve(ADA, ADA_PW) == 0
+    with psycopg.connect(lab_url) as conn:
+        [(action, actor, db_user)] = conn.execute(
+            "SELECT action, actor, db_user FROM lab_certificate_actions").fetchall()
+        [(audit_user,)] = conn.execute("SELECT db_user FROM lab_audit WHERE action = "
+                                       "'certificate.approve'").fetchall()
+    assert (action, actor, db_user, audit_user) == ("approve", ADA, "magbench_admin",
+                                                    "magbench_admin")
+    pdf = out / f"{number}.pdf"
+    verify = ["certificate", "verify", str(pdf), "--keys", keys, "--config"]
+    capsys.readouterr()
+    assert cli.main([*verify, str(office)]) == 0, capsys.readouterr().out
+    assert cli.main(["sync", "--once", "--config", str(bench)]) == 0
+    capsys.readouterr()
+    assert cli.main([*verify, str(bench)]) == 0, capsys.readouterr().out
+    assert f"store: approved by {ADA}" in capsys.readouterr().out
+    assert cli.main(["runs", "--station", "all", "--config", str(office)]) == 0
+    assert cli.main(["certificate", "withdraw", number, "--reason", "wrong customer",
+                     "--config", str(office)]) == 0
+    capsys.readouterr()
+    assert cli.main([*verify, str(bench)]) != 0
+    assert "WITHDRAWN" in capsys.readouterr().out
+
+
+def test_the_office_amends_a_lab_certificate_under_the_next_lab_number(
+        lab, lab_url, tmp_path) -> None:  # noqa: F811
+    bench = join_bench(lab, tmp_path / "B1", "B1", lab_url)
+    assert cli.main(issue_args(lab, bench, tmp_path / "B1" / "out")) == 0
+    [(number, seq, _)] = lab_numbers(lab_url)
+    out = tmp_path / "amended"
+    out.mkdir()
+    assert cli.main(["certificate", "amend", number, "--reason", "customer's address",
+                     "--customer", "Drillco Ltd, 2 Rig Lane", "--out", str(out),
+                     "--config", str(office_config(tmp_path, lab_url))]) == 0
+    found = lab_numbers(lab_url)
+    assert [s for _, s, _ in found] == [seq, seq + 1]
+    with psycopg.connect(lab_url) as conn:
+        [(replaces,)] = conn.execute("SELECT replaces FROM lab_certificates WHERE seq = %s",
+                                     (seq + 1,)).fetchall()
+        [(amend,)] = conn.execute("SELECT action FROM lab_certificate_actions").fetchall()
+    assert (replaces, amend) == (number, "amend")
+
+
+def test_a_bench_loads_a_certificate_the_office_approved_in_the_lab(
+        lab, lab_url, tmp_path, capsys) -> None:  # noqa: F811
+    from helpers.approval_lab import ADA, ADA_PW
+
+    bench = join_bench(lab, tmp_path / "B1", "B1", lab_url)
+    assert cli.main(issue_args(lab, bench, tmp_path / "B1" / "out")) == 0
+    [(number, _, _)] = lab_numbers(lab_url)
+    secret = tmp_path / "pw"
+    secret.write_text(ADA_PW)
+    assert cli.main(["certificate", "approve", number, "--approver", ADA, "--passphrase-file",
+                     str(secret), "--keys", str(lab["keys"].folder), "--config",
+                     str(office_config(tmp_path, lab_url)), "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    assert cli.main(["tool", "load", number, "--operator", "t", "--sim", "--config",
+                     str(bench)]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith(f"loaded calibration {lab['runs']['calibration']} (certificate "
+                            f"{number}) into sub SIM-000000")
