@@ -155,7 +155,8 @@ class LabBook(LabStore):
             self._add_files(cert_id, files)
             self._audit("certificate.issue", run_id,
                         {"number": number, "files": sorted(files), "replaces": replaces,
-                         "clock_offset_s": round(self.offset_s, 3)})
+                         "clock_offset_s": round(self.offset_s, 3),
+                         "lock_wait_s": round(self.last_wait_s, 3)})
             if old is not None:
                 self._add_action(old, "amend", reason, {"replaced_by": number}, self.actor)
             self.conn.commit()
