@@ -216,9 +216,8 @@ def _verify_in_lab(pdf: Path, data: bytes, keys: KeyStore, config: Any) -> Verif
     with lab_connection(config) as (conn, url):
         try:
             station = station_of_certificate(conn, number)
-        except UserInputError:
-            return verify_certificate(pdf, keys, None, f"store: no certificate {number} "
-                                      "numbered by the lab store")
+        except UserInputError as exc:  # not the lab's number (or a legacy one)
+            return verify_certificate(pdf, keys, None, f"store: {exc}")
         return verify_certificate(pdf, keys, LabBook(conn, station, url, "verify"))
 
 

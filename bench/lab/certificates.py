@@ -77,7 +77,15 @@ def station_of_certificate(conn: Any, number: str) -> Station:
     row = conn.execute("SELECT s.store_uid::text, s.code, s.name FROM lab_certificates c "
                        "JOIN stations s ON s.store_uid = c.store_uid WHERE c.number = %s",
                        (number,)).fetchone()
+    legacy = [c for (c,) in conn.execute(
+        "SELECT s.code FROM certificates c JOIN stations s ON s.store_uid = c.store_uid "
+        "WHERE c.number = %s ORDER BY s.code", (number,))] if row is None else []
     conn.commit()
+    if legacy:
+        raise UserInputError(f"certificate {number} was numbered by station "
+                             f"{', '.join(legacy)} before it joined the lab (a legacy "
+                             "number, not the lab's): approve, amend or withdraw it on that "
+                             "bench, without [lab] url")
     if row is None:
         raise UserInputError(f"no certificate {number} in the lab store; `magbench show RUN "
                              "--station CODE` lists a run's certificates")

@@ -237,3 +237,41 @@ def test_a_bench_loads_a_certificate_the_office_approved_in_the_lab(
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith(f"loaded calibration {lab['runs']['calibration']} (certificate "
                             f"{number}) into sub SIM-000000")
+
+
+def test_a_run_that_has_not_arrived_is_refused_with_the_sync_to_run(
+        lab, lab_url, tmp_path, capsys) -> None:  # noqa: F811
+    from helpers.lab_bench import record_run
+
+    from bench.store import Store
+
+    config = join_bench(lab, tmp_path / "B1", "B1", lab_url)
+    with Store.open(tmp_path / "B1" / "B1.sqlite") as store:
+        running = record_run(store, 5, code=None, end=False)  # not ended: not synced
+    out = tmp_path / "out"
+    args = issue_args(lab, config, out)
+    args[2] = running
+    capsys.readouterr()
+    assert cli.main(args) == 2
+    assert capsys.readouterr().err == (f"magbench: error: run {running} is not in the lab "
+                                       "store yet; run `magbench sync` on B1\n")
+    assert list(out.iterdir()) == [] and lab_numbers(lab_url) == []
+
+
+def test_a_legacy_certificate_is_read_in_the_lab_and_approved_only_on_its_bench(
+        lab, lab_url, tmp_path, capsys) -> None:  # noqa: F811
+    year = dt.datetime.now(dt.UTC).year
+    config = bench_config(lab, tmp_path / "B1", "B1", "")
+    copy_journal(Path(lab["store"]), tmp_path / "B1" / "B1.sqlite")
+    assert cli.main(issue_args(lab, config, tmp_path / "B1" / "old")) == 0
+    config.write_text(config.read_text().replace('url = ""', f'url = "{lab_url}"'))
+    assert cli.main(["lab", "register", "--config", str(config)]) == 0
+    assert cli.main(["sync", "--once", "--config", str(config)]) == 0
+    capsys.readouterr()
+    code = cli.main(["certificate", "withdraw", f"TCL-{year}-0001", "--reason", "x",
+                     "--config", str(office_config(tmp_path, lab_url))])
+    assert code == 2
+    assert capsys.readouterr().err == (
+        f"magbench: error: certificate TCL-{year}-0001 was numbered by station B1 before it "
+        "joined the lab (a legacy number, not the lab's): approve, amend or withdraw it on "
+        "that bench, without [lab] url\n")
