@@ -149,6 +149,11 @@ def cmd_lab_show(args: argparse.Namespace) -> int:
                 # a legacy number (the bench's own, before the lab) is unique only with
                 # its station
                 entry.update(station_code=station.code, numbered_by=store.numbered_by(cert))
+                record = store.lab_record(cert)
+                for action, user in zip(entry["actions"], record.pop("action_db_users", ()),
+                                        strict=True):
+                    action["db_user"] = user
+                entry.update(record)
             print(to_json_text(doc))
         else:
             text = format_run(store, key, integrity)

@@ -275,10 +275,13 @@ class LabBook(LabStore):
                                  r["issued_by"], json.loads(r["document"]), files,
                                  r["replaces"], actions)
 
-    def issue_record(self, number: str) -> dict[str, Any]:
-        """Who issued a lab certificate, the database user, and the clocks."""
-        rows = self._query("SELECT issued_at, issued_by, db_user, bench_time, clock_offset_s "
-                           "FROM lab_certificates WHERE number = %(n)s", {"n": number})
-        if not rows:
-            raise UserInputError(f"no lab-numbered certificate {number}")
-        return dict(rows[0])
+    def lab_record(self, cert: StoredCertificate) -> dict[str, Any]:
+        """What the lab adds to a certificate it numbered (nothing for a legacy one): the
+        database user of its issue and of each action, the issuing PC's clock and offset."""
+        if cert.id < 0:
+            return {}
+        [row] = self._query("SELECT db_user, bench_time, clock_offset_s FROM lab_certificates "
+                            "WHERE id = %(c)s", {"c": cert.id})
+        users = dict(self._tuples("SELECT id, db_user FROM lab_certificate_actions WHERE "
+                                  "certificate_id = %(c)s", {"c": cert.id}))
+        return {**row, "action_db_users": [users[a.id] for a in cert.actions]}

@@ -193,6 +193,14 @@ def test_an_office_pc_approves_a_benchs_draft_and_verify_passes_there_and_on_the
     assert cli.main([*verify, str(bench)]) == 0, capsys.readouterr().out
     assert f"store: approved by {ADA}" in capsys.readouterr().out
     assert cli.main(["runs", "--station", "all", "--config", str(office)]) == 0
+    capsys.readouterr()
+    assert cli.main(["show", f"B1:{lab['runs']['as_left']}", "--station", "all", "--json",
+                     "--config", str(office)]) == 0
+    [shown] = json.loads(capsys.readouterr().out)["certificates"]
+    assert (shown["number"], shown["state"], shown["numbered_by"], shown["db_user"]) == \
+        (number, "approved", "lab", "magbench_admin")
+    assert [(a["action"], a["actor"], a["db_user"]) for a in shown["actions"]] == \
+        [("approve", ADA, "magbench_admin")]
     assert cli.main(["certificate", "withdraw", number, "--reason", "wrong customer",
                      "--config", str(office)]) == 0
     capsys.readouterr()
