@@ -31,6 +31,7 @@ from bench.store import CertificateNumberTaken
 from bench.store.schema import CertificateAction, StoredCertificate
 
 PREFIX_SETTING = "certificate_prefix"
+LOCK_WAIT_S = 120  # the longest wait for a series' lock (others render under it, ~1-2 s each)
 # the server's clock as the journal writes times (ISO 8601, UTC, milliseconds)
 SERVER_NOW = ("to_char(clock_timestamp() AT TIME ZONE 'UTC', "
               "'YYYY-MM-DD\"T\"HH24:MI:SS.MS\"+00:00\"')")
@@ -117,11 +118,20 @@ class LabBook(LabStore):
     def numbering(self, prefix: str, year: int) -> Iterator[None]:
         """Hold the (prefix, year) advisory lock (a session lock: it goes with the
         connection if this process dies) while the number is read and the certificate
-        rendered and inserted."""
+        rendered and inserted; refused (one line) after ``LOCK_WAIT_S`` of waiting."""
+        import psycopg
+
         record_prefix(self.conn, prefix)
         start = time.perf_counter()
-        self.conn.execute("SELECT pg_advisory_lock(%s, %s)", series_lock_key(prefix, year))
-        self.conn.commit()
+        try:
+            self.conn.execute(f"SET LOCAL lock_timeout = '{LOCK_WAIT_S}s'")
+            self.conn.execute("SELECT pg_advisory_lock(%s, %s)", series_lock_key(prefix, year))
+            self.conn.commit()
+        except psycopg.errors.LockNotAvailable:
+            self.conn.rollback()
+            raise UserInputError(f"the lab's numbering of {prefix} {year} has been held by "
+                                 f"another issue for {LOCK_WAIT_S} s (a bench stuck while "
+                                 "rendering?); nothing was issued; try again") from None
         self.last_wait_s = time.perf_counter() - start
         try:
             yield

@@ -283,3 +283,23 @@ def test_a_legacy_certificate_is_read_in_the_lab_and_approved_only_on_its_bench(
         f"magbench: error: certificate TCL-{year}-0001 was numbered by station B1 before it "
         "joined the lab (a legacy number, not the lab's): approve, amend or withdraw it on "
         "that bench, without [lab] url\n")
+
+
+def test_a_series_held_too_long_by_another_issue_is_refused_and_nothing_written(
+        lab, lab_url, tmp_path, monkeypatch, capsys) -> None:  # noqa: F811
+    import bench.lab.certificates as lab_certificates
+
+    monkeypatch.setattr(lab_certificates, "LOCK_WAIT_S", 1)
+    config = join_bench(lab, tmp_path / "B1", "B1", lab_url)
+    year = dt.datetime.now(dt.UTC).year
+    out = tmp_path / "out"
+    with psycopg.connect(lab_url, autocommit=True) as holder:  # an issue stuck under the lock
+        holder.execute("SELECT pg_advisory_lock(%s, %s)",
+                       lab_certificates.series_lock_key("TCL", year))
+        capsys.readouterr()
+        assert cli.main(issue_args(lab, config, out)) == 2
+    assert capsys.readouterr().err == (
+        f"magbench: error: the lab's numbering of TCL {year} has been held by another issue "
+        "for 1 s (a bench stuck while rendering?); nothing was issued; try again\n")
+    assert list(out.iterdir()) == [] and lab_numbers(lab_url) == []
+    assert cli.main(issue_args(lab, config, out)) == 0  # the holder gone, the lock with it
