@@ -16,6 +16,7 @@ unchanged; each action records the database user beside the approver.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as dt
 import hashlib
 import json
@@ -243,14 +244,11 @@ class LabBook(LabStore):
                            "number = %(n)s", {"n": number})
         if rows:
             return self._lab_certificate(rows[0])
-        legacy = LabStore.certificate(self, number)
-        return StoredCertificate(-legacy.id, legacy.number, legacy.run_id, legacy.issued_at,
-                                 legacy.issued_by, legacy.document, legacy.files,
-                                 legacy.replaces, legacy.actions)
+        return _legacy(LabStore.certificate(self, number))
 
     def certificates(self, run: Any = None) -> list[StoredCertificate]:
         """The legacy certificates (oldest first), then the lab's."""
-        legacy = [self.certificate(c.number) for c in LabStore.certificates(self, run)]
+        legacy = [_legacy(c) for c in LabStore.certificates(self, run)]
         where = "" if run is None else "AND run_id = %(r)s"
         rows = self._query(f"SELECT * FROM lab_certificates WHERE store_uid = %(s)s {where} "
                            "ORDER BY id", {} if run is None else {"r": self._id(run)})
@@ -295,3 +293,8 @@ class LabBook(LabStore):
         users = dict(self._tuples("SELECT id, db_user FROM lab_certificate_actions WHERE "
                                   "certificate_id = %(c)s", {"c": cert.id}))
         return {**row, "action_db_users": [users[a.id] for a in cert.actions]}
+
+
+def _legacy(cert: StoredCertificate) -> StoredCertificate:
+    """A certificate of the mirrored journal, its id negated: never taken for a lab row."""
+    return dataclasses.replace(cert, id=-cert.id)
