@@ -18,16 +18,16 @@ from bench.integrity.verification import uncovered
 from bench.lab.schema import column_list
 from bench.ports import Sample
 from bench.reference.samples import SampleSet
-from bench.store.run_data import result_from_row
+from bench.store.run_data import measurement_from_row, result_from_row
 from bench.store.runs import run_from_row
 from bench.store.samples import SAMPLE_COLUMNS, SAMPLE_SET_COLUMNS, sample_list, sample_set
 from bench.store.schema import (
     CertificateAction,
     Event,
-    Measurement,
     Run,
     RunRef,
     StoredCertificate,
+    StoredMeasurement,
     StoredResult,
 )
 
@@ -191,9 +191,8 @@ class LabStore:
     def results(self, run: Any) -> list[StoredResult]:
         return [result_from_row(r) for r in self._of_run("results", run)]
 
-    def measurements(self, run: Any) -> list[Measurement]:
-        return [Measurement(**{k: v for k, v in r.items() if k != "store_uid"})
-                for r in self._of_run("measurements", run)]
+    def measurements(self, run: Any) -> list[StoredMeasurement]:
+        return [measurement_from_row(r) for r in self._of_run("measurements", run)]
 
     def events(self, run: Any, kind: str | None = None) -> list[Event]:
         rows = self._of_run("events", run, "AND (%(k)s::text IS NULL OR kind = %(k)s)",

@@ -111,9 +111,13 @@ class RunData(StoreFile):
     def measurements(self, run: RunKey) -> list[StoredMeasurement]:
         rows = self._query("SELECT * FROM measurements WHERE run_id = ? ORDER BY id",
                            (self._ref(run).id,))
-        return [StoredMeasurement(r["id"], r["run_id"], r["name"], r["value"], r["unit"],
-                                  r["low"], r["high"], Verdict(r["verdict"]), r["station"],
-                                  r["t"]) for r in rows]
+        return [measurement_from_row(r) for r in rows]
+
+
+def measurement_from_row(r: Any) -> StoredMeasurement:
+    """A measurements row (any mapping of its columns: the journal's, or the lab store's)."""
+    return StoredMeasurement(r["id"], r["run_id"], r["name"], r["value"], r["unit"], r["low"],
+                             r["high"], Verdict(r["verdict"]), r["station"], r["t"])
 
 
 def result_from_row(r: Any) -> StoredResult:
