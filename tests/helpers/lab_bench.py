@@ -16,6 +16,7 @@ from cryptography.x509.oid import NameOID
 
 from bench.integrity.keys import KeySigner
 from bench.lab.schema import column_list, mirror_columns
+from bench.outcomes import Measurement
 from bench.ports import Sample
 from bench.store import Store
 
@@ -50,7 +51,7 @@ def record_run(store: Store, samples: int = 50, *, code: str | None = "B2",
                               "rest"))
     store.add_event(ref, "step", "rest", {"samples": samples, "π": 3.14159})
     store.add_result(ref, a_result())
-    store.add_measurement(ref, "noise m_x", 0.01, "µT", None, 0.05, "pass")
+    store.add_measurement(ref, Measurement("noise m_x", 0.01, "µT", None, 0.05, "pass", None))
     if end:
         store.finish_run(ref, "finished", "done", "pass", sealer=sealer)
     return ref.uid
@@ -114,3 +115,10 @@ def _of_running(table: str, row: tuple[Any, ...], running: set[int]) -> bool:
     if "run_id" in names:
         return row[names.index("run_id")] in running
     return False
+
+
+def past_the_guard(conn: Any) -> None:
+    """A superuser's session whose triggers do not fire (``session_replication_role``):
+    the one way past the lab's append-only guard, for the tests that edit a lab row as a
+    rogue DBA would."""
+    conn.execute("SET session_replication_role = replica")
