@@ -30,6 +30,21 @@ def add_parsers(sub: a.Subparsers) -> None:
                                                    "under its [station] code (once)")
     register.add_argument("--config", type=Path, metavar="FILE")
     register.set_defaults(func=cmd_register)
+    for kind, what, meta in (("bench", "a bench's login (inserts only its own station's rows, "
+                                       "reads all)", "CODE"),
+                             ("approver", "a person's login that approves certificates "
+                                          "(inserts certificate actions and approved files)",
+                              "NAME"),
+                             ("auditor", "a read-only login", "NAME")):
+        add = lab_sub.add_parser(f"add-{kind}", help=what + "; its generated password goes "
+                                 "into a new 0600 password file, nowhere else")
+        add.add_argument("name", metavar=meta)
+        add.add_argument("--password-file", type=Path, metavar="FILE",
+                         help="the pgpass file to create (default: ./LOGIN.pgpass)")
+        add.add_argument("--url", metavar="URL", help="the DBA's URL (default: "
+                         "MAGBENCH_LAB_URL, then [lab] url)")
+        add.add_argument("--config", type=Path, metavar="FILE")
+        add.set_defaults(func=cmd_add_login, kind=kind)
 
 
 @contextlib.contextmanager
@@ -74,6 +89,20 @@ def cmd_register(args: argparse.Namespace) -> int:
         new = register(conn, store_uid, code, config.station.name)
     print(f"{'registered' if new else 'already registered:'} store {store_uid} as station "
           f"{code} ({config.station.name})")
+    return 0
+
+
+def cmd_add_login(args: argparse.Namespace) -> int:
+    from bench.lab.roles import add_login, login_name
+
+    config = load_config(args.config)
+    login = login_name(args.kind, args.name)
+    path = args.password_file or Path(f"{login}.pgpass")
+    with lab_connection(config, args.url) as (conn, _):
+        made = add_login(conn, args.kind, args.name, path, conn.info.dbname)
+    print(f"login {made.login} created; its password is in {made.password_file} (mode "
+          "0600, pgpass format): install it as the login's ~/.pgpass or point PGPASSFILE "
+          "(or ?passfile= in the URL) at it; it is not shown anywhere else")
     return 0
 
 

@@ -77,6 +77,10 @@ def lab_errors(url: str) -> Iterator[None]:
     except Exception as exc:
         if is_connection_error(exc):
             raise unreachable(exc, url) from None
+        if isinstance(exc, _psycopg().errors.InsufficientPrivilege):
+            raise UserInputError(f"the lab store refused this login: {first_line(exc)} (is "
+                                 "the URL's login this bench's, or an approver's for an "
+                                 "approval?)") from None
         raise
 
 

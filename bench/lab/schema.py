@@ -26,6 +26,7 @@ from typing import Any
 
 from bench.errors import UserInputError
 from bench.lab.connection import connect, lab_errors
+from bench.lab.roles import ROLES_STEP, roles_statements, unguarded_tables
 from bench.store.schema import MIGRATIONS as JOURNAL_MIGRATIONS
 
 # the journal's tables a run's push carries, in the order a run is pushed
@@ -153,7 +154,7 @@ def _v1() -> LabMigration:
 
 @cache
 def migrations() -> tuple[LabMigration, ...]:
-    return (_v1(),)
+    return (_v1(), LabMigration(2, ROLES_STEP, roles_statements(MIRRORED)))
 
 
 def lab_schema_version() -> int:
@@ -179,8 +180,18 @@ def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
                     conn.execute(statement)
                 conn.execute("INSERT INTO magbench_schema (version, description) VALUES "
                              "(%s, %s)", (step.version, step.description))
+        _refuse_unguarded(conn)
         conn.commit()
     return before, max(before, known)
+
+
+def _refuse_unguarded(conn: Any) -> None:
+    """A migration that added a table without the roles' append-only guard is not
+    committed (``bench.lab.roles.guard_table``)."""
+    left = unguarded_tables(conn)
+    if left:
+        raise UserInputError(f"lab migration left table(s) {', '.join(left)} without the "
+                             "append-only guard; nothing was changed (a magbench bug)")
 
 
 def _version(conn: Any) -> int:

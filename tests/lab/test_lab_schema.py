@@ -59,10 +59,10 @@ def test_a_client_refuses_a_lab_store_without_its_schema_or_newer_or_older(pg) -
 def test_a_client_newer_than_the_lab_schema_is_told_to_migrate(lab_url, monkeypatch) -> None:
     import bench.lab.schema as schema
 
-    monkeypatch.setattr(schema, "lab_schema_version", lambda: 2)  # a client of schema v2
+    monkeypatch.setattr(schema, "lab_schema_version", lambda: 3)  # a client of schema v3
     with psycopg.connect(lab_url) as conn, pytest.raises(
-            UserInputError, match=r"^the lab store's schema is v1, older than this "
-                                  r"magbench's v2; upgrade it with `magbench lab migrate`$"):
+            UserInputError, match=r"^the lab store's schema is v2, older than this "
+                                  r"magbench's v3; upgrade it with `magbench lab migrate`$"):
         check_version(conn)
 
 
@@ -77,4 +77,5 @@ def test_two_migrations_at_once_create_the_schema_once(pg) -> None:
         t.start()
     for t in threads:
         t.join()
-    assert sorted(results) == [(0, 1), (1, 1)]
+    v = lab_schema_version()
+    assert sorted(results) == [(0, v), (v, v)]

@@ -9,7 +9,13 @@ from typing import Any
 
 import psycopg
 import pytest
-from helpers.lab_bench import assert_lab_equals_journal, record_run, test_sealer, write_config
+from helpers.lab_bench import (
+    assert_lab_equals_journal,
+    past_the_guard,
+    record_run,
+    test_sealer,
+    write_config,
+)
 
 from bench.app import cli
 from bench.store import Store
@@ -93,6 +99,7 @@ def test_the_lab_view_lists_and_shows_arrived_runs_with_their_station(bench, cap
 def test_an_edited_lab_row_shows_as_tampered(bench, capsys) -> None:
     magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
     with psycopg.connect(bench["url"], autocommit=True) as conn:
+        past_the_guard(conn)
         conn.execute("UPDATE samples SET mx = mx + 1e-6 WHERE id = (SELECT min(id) FROM "
                      "samples)")
     code, out, _ = magbench(capsys, "show", bench["uids"][0], "--station", "B2",

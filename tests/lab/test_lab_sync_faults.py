@@ -13,7 +13,13 @@ from typing import Any
 
 import psycopg
 import pytest
-from helpers.lab_bench import assert_lab_equals_journal, record_run, test_sealer, write_config
+from helpers.lab_bench import (
+    assert_lab_equals_journal,
+    past_the_guard,
+    record_run,
+    test_sealer,
+    write_config,
+)
 
 from bench.app import cli
 from bench.app.sync_commands import sync_once
@@ -191,6 +197,7 @@ def test_an_edited_lab_row_of_a_half_pushed_run_stops_the_sync(bench) -> None:
     with pytest.raises(KeyboardInterrupt):
         sync_once(_cfg(bench), chunk_rows=CHUNK, on_chunk=stop)
     with psycopg.connect(bench["url"], autocommit=True) as conn:
+        past_the_guard(conn)
         [(sid,)] = conn.execute("SELECT min(id) FROM samples").fetchall()
         conn.execute("UPDATE samples SET mz = mz + 1e-9 WHERE id = %s", (sid,))
     with pytest.raises(LabConflict, match=rf"^samples \(store_uid {bench['store_uid']}, id "
