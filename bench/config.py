@@ -40,6 +40,7 @@ the turntable and the sensor sub, the verification tolerances, and the store.
     [lab]                          # the lab store (PostgreSQL; `magbench sync`, `--station`)
     url = "postgresql://bench2@lab-db/magbench"   # or MAGBENCH_LAB_URL; never a password
     timeout_s = 10                 # connecting, and a server that stops answering
+    ca_file = "/etc/magbench/lab-ca.pem"   # the lab's CA: TLS, sslmode=verify-full
 
     [laboratory]                   # on every certificate
     name = "Magbench calibration laboratory"
@@ -107,6 +108,9 @@ class LabConfig(_Section):
     url: str = Field("", description="postgresql://USER@HOST/DB, without a password (a "
                                      "password file or PGPASSWORD holds it)")
     timeout_s: Finite = Field(10.0, gt=0, le=300)
+    ca_file: str | None = Field(None, min_length=1,
+                                description="the lab's CA certificate (PEM): off the local "
+                                            "socket, TLS with sslmode=verify-full against it")
 
 
 class Location(_Section):

@@ -102,6 +102,25 @@ def pg() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="session")
+def pg_tls(tmp_path_factory: Any) -> Iterator[Any]:
+    """A second server that also listens on 127.0.0.1 with TLS (a CA and a server
+    certificate made for the session: ``pg_tls.ca_file``) and asks for passwords there."""
+    from helpers.postgres import pg_bin, pg_server
+    from helpers.tls import make_ca, server_cert, write_cert, write_key
+
+    if pg_bin() is None:
+        pytest.skip("no PostgreSQL server binaries (apt-get install postgresql)")
+    folder = tmp_path_factory.mktemp("tls")
+    ca = make_ca()
+    server = server_cert(ca)
+    files = (write_cert(server.cert, folder / "server.crt"),
+             write_key(server.key, folder / "server.key"))
+    with pg_server(pg_bin(), files) as srv:
+        srv.ca_file = write_cert(ca.cert, folder / "ca.pem")  # type: ignore[attr-defined]
+        yield srv
+
+
+@pytest.fixture(scope="session")
 def lab_template(pg: Any) -> str:
     """A database with the lab schema, the template of each test's lab database."""
     import psycopg

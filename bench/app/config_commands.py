@@ -6,16 +6,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 from bench.app import arguments as a
 from bench.app.bench_factory import connected_sensor, connected_turntable, maybe_simulated
 from bench.config import BenchConfig, load_config
-from bench.errors import DeviceUnavailable
+from bench.errors import DeviceUnavailable, LabUnreachable, UserInputError
 from bench.ports import DeviceError
 
 EXIT_DEVICE = 4
+LAB_ENV_URL = "MAGBENCH_LAB_URL"  # bench.lab.connection.ENV_URL (not imported: psycopg)
 CHECK_SCHEMA_VERSION = 1
 
 
@@ -54,7 +56,12 @@ def check_config(path: Path | None, sim: bool, as_json: bool = False) -> int:
         lines.append(line)
         report["sensor"], line = _check_sensor(config)
         lines.append(line)
-    report["ok"] = report["turntable"]["ok"] and report["sensor"]["ok"]
+    checked = ["turntable", "sensor"]
+    if config.lab.url or os.environ.get(LAB_ENV_URL):
+        report["lab"], line = _check_lab(config)
+        lines.append(line)
+        checked.append("lab")
+    report["ok"] = all(report[k]["ok"] for k in checked)
     lines.append("all checks passed" if report["ok"] else "some checks FAILED")
     print(json.dumps(report, indent=2) if as_json else "\n".join(lines))
     return 0 if report["ok"] else EXIT_DEVICE
@@ -83,3 +90,24 @@ def _check_sensor(config: BenchConfig) -> tuple[dict[str, Any], str]:
     return ({"ok": True, "error": None, "model": ident.model, "serial": ident.serial,
              "firmware": ident.firmware},
             f"sensor sub: {ident.model} serial {ident.serial} firmware {ident.firmware}")
+
+
+def _check_lab(config: BenchConfig) -> tuple[dict[str, Any], str]:
+    """The lab store reached with this bench's URL: its schema, the login, and the
+    connection's TLS version.  A URL with a password is refused (exit 2) before any of it."""
+    from bench.lab.connection import connect, lab_errors, lab_url, redacted, tls_version
+    from bench.lab.schema import check_version
+
+    url = lab_url(config)
+    try:
+        with lab_errors(url), connect(url, config.lab.timeout_s) as conn:
+            version = check_version(conn)
+            [(login,)] = conn.execute("SELECT current_user").fetchall()
+            tls = tls_version(conn)
+    except (LabUnreachable, UserInputError) as exc:
+        return ({"ok": False, "error": str(exc), "url": redacted(url)},
+                f"lab store: FAILED — {exc}")
+    doc = {"ok": True, "error": None, "url": redacted(url), "schema_version": version,
+           "login": login, "tls": tls}
+    how = f"TLS {tls} (verify-full)" if tls else "local socket, no TLS"
+    return doc, f"lab store: {redacted(url)} — schema v{version}, login {login}, {how}"

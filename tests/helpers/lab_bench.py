@@ -72,11 +72,12 @@ def a_result() -> Any:
 
 
 def write_config(folder: Path, store: Path, code: str | None, url: str,
-                 name: str | None = None) -> Path:
+                 name: str | None = None, ca_file: Path | None = None) -> Path:
     path = folder / f"bench-{code or 'none'}.toml"
     station = f'name = "{name or f"Bench {code}"}"\n' + (f'code = "{code}"\n' if code else "")
+    ca = f'ca_file = "{ca_file}"\n' if ca_file else ""
     path.write_text(f'[station]\n{station}\n[store]\npath = "{store}"\n\n'
-                    f'[lab]\nurl = "{url}"\ntimeout_s = 3\n', encoding="utf-8")
+                    f'[lab]\nurl = "{url}"\ntimeout_s = 3\n{ca}', encoding="utf-8")
     return path
 
 
@@ -122,3 +123,11 @@ def past_the_guard(conn: Any) -> None:
     the one way past the lab's append-only guard, for the tests that edit a lab row as a
     rogue DBA would."""
     conn.execute("SET session_replication_role = replica")
+
+
+def a_ca_file(folder: Path) -> Path:
+    """A CA certificate file, for a configuration that points at a lab over the network
+    (which takes TLS against the lab's CA) where no server answers."""
+    from helpers.tls import make_ca, write_cert
+
+    return write_cert(make_ca().cert, folder / "lab-ca.pem")

@@ -37,10 +37,15 @@ def pg_bin() -> Path | None:
 
 
 class PgServer:
-    """One server: ``start``, ``url(db)``, ``new_database``, ``stop_immediate``, ``stop``."""
+    """One server: ``start``, ``url(db)``, ``new_database``, ``stop_immediate``, ``stop``.
 
-    def __init__(self, bin_dir: Path) -> None:
+    With ``tls`` (a certificate and key file) it also listens on 127.0.0.1 at
+    ``tcp_port``, TLS only, asking for a SCRAM password there (the socket stays trust)."""
+
+    def __init__(self, bin_dir: Path, tls: tuple[Path, Path] | None = None) -> None:
         self.bin = bin_dir
+        self.tls = tls
+        self.tcp_port = _free_port() if tls else None
         self.dir = Path(tempfile.mkdtemp(prefix=PREFIX, dir="/tmp"))
         self.data = self.dir / "data"
         (self.dir / "owner").write_text(str(os.getpid()))  # the test process it serves
@@ -59,12 +64,28 @@ class PgServer:
     def init(self) -> None:
         self._run("initdb", "-D", str(self.data), "-U", ADMIN, "-A", "trust", "-E", "UTF8",
                   "--locale=C.UTF-8", "--no-sync")
+        if self.tls:
+            (self.data / "pg_hba.conf").write_text(
+                "local all all trust\nhostssl all all 127.0.0.1/32 scram-sha-256\n")
+            for i, src in enumerate(self.tls):  # the server's own copies, its user's
+                dst = self.dir / ("server.crt", "server.key")[i]
+                shutil.copyfile(src, dst)
+                dst.chmod(0o600)
+                if self._as_postgres:
+                    shutil.chown(dst, "postgres", "postgres")
+
+    def _options(self) -> str:
+        base = f"-k {self.dir} -c fsync=off -c max_connections=60"
+        if not self.tls:
+            return f"-c listen_addresses='' -p {PORT} {base}"
+        return (f"-c listen_addresses=127.0.0.1 -p {self.tcp_port} {base} -c ssl=on "
+                f"-c ssl_cert_file={self.dir / 'server.crt'} "
+                f"-c ssl_key_file={self.dir / 'server.key'}")
 
     def start(self) -> None:
         """Start (or restart after ``stop_immediate``) on the same socket."""
         self._run("pg_ctl", "-D", str(self.data), "-l", str(self.dir / "log"), "-w", "-o",
-                  f"-c listen_addresses='' -k {self.dir} -p {PORT} -c fsync=off "
-                  "-c max_connections=60", "start")
+                  self._options(), "start")
 
     @property
     def pid(self) -> int | None:
@@ -74,7 +95,11 @@ class PgServer:
             return None
 
     def url(self, db: str = "postgres") -> str:
-        return f"postgresql://{ADMIN}@/{db}?host={self.dir}&port={PORT}"
+        return f"postgresql://{ADMIN}@/{db}?host={self.dir}&port={self.tcp_port or PORT}"
+
+    def tcp_url(self, login: str, db: str) -> str:
+        """``login``'s URL over TCP (TLS) to ``localhost``, the name the certificate holds."""
+        return f"postgresql://{login}@localhost:{self.tcp_port}/{db}"
 
     def new_database(self, template: str | None = None) -> str:
         """A fresh database (cloned from ``template`` if given); returns its URL."""
@@ -131,10 +156,18 @@ def stop_orphans() -> None:
         orphan.stop()
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 @contextlib.contextmanager
-def pg_server(bin_dir: Path) -> Iterator[PgServer]:
+def pg_server(bin_dir: Path, tls: tuple[Path, Path] | None = None) -> Iterator[PgServer]:
     stop_orphans()
-    server = PgServer(bin_dir)
+    server = PgServer(bin_dir, tls)
     try:
         server.init()
         server.start()

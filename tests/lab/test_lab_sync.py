@@ -10,6 +10,7 @@ from typing import Any
 import psycopg
 import pytest
 from helpers.lab_bench import (
+    a_ca_file,
     assert_lab_equals_journal,
     past_the_guard,
     record_run,
@@ -125,7 +126,8 @@ def test_a_refused_port_is_exit_4_in_one_line(bench, capsys, tmp_path) -> None:
         port = s.getsockname()[1]
     (tmp_path / "x").mkdir()
     config = write_config(tmp_path / "x", bench["path"], "B2",
-                          f"postgresql://bench@127.0.0.1:{port}/lab")
+                          f"postgresql://bench@127.0.0.1:{port}/lab",
+                          ca_file=a_ca_file(tmp_path))
     code, out, err = magbench(capsys, "sync", "--once", "--config", str(config))
     assert code == 4 and out == "" and err.count("\n") == 1
     assert err.startswith("magbench: lab store unreachable: cannot reach the lab store at "

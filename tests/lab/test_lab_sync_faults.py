@@ -14,6 +14,7 @@ from typing import Any
 import psycopg
 import pytest
 from helpers.lab_bench import (
+    a_ca_file,
     assert_lab_equals_journal,
     past_the_guard,
     record_run,
@@ -137,7 +138,7 @@ def test_a_run_recorded_while_the_lab_is_unreachable_syncs_later(bench, tmp_path
         port = s.getsockname()[1]
     (tmp_path / "down").mkdir()
     down = write_config(tmp_path / "down", bench["path"], "B2",
-                        f"postgresql://bench@127.0.0.1:{port}/lab")
+                        f"postgresql://bench@127.0.0.1:{port}/lab", ca_file=a_ca_file(tmp_path))
     with Store.open(bench["path"]) as store:  # the bench records regardless
         bench["uids"].append(record_run(store, 20, sealer=bench["sealer"]))
     assert cli.main(["sync", "--once", "--config", str(down)]) == 4
@@ -156,7 +157,8 @@ def test_a_server_that_accepts_and_never_answers_is_given_up_on(bench, tmp_path,
     accepting.start()
     (tmp_path / "silent").mkdir()
     config = write_config(tmp_path / "silent", bench["path"], "B2",
-                          f"postgresql://bench@127.0.0.1:{silent.getsockname()[1]}/lab")
+                          f"postgresql://bench@127.0.0.1:{silent.getsockname()[1]}/lab",
+                          ca_file=a_ca_file(tmp_path))
     start = time.monotonic()
     try:
         assert cli.main(["sync", "--once", "--config", str(config)]) == 4

@@ -3,25 +3,59 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+from urllib.parse import quote
 
 import pytest
+from helpers.lab_bench import a_ca_file
 
 from bench.app import cli
 from bench.config import config_from_dict
 from bench.errors import UserInputError
-from bench.lab.connection import lab_url
+from bench.lab.connection import lab_url, with_tls
 from bench.lab.reader import lab_uid, split_run_key
 
 
 def test_the_url_comes_from_the_option_then_the_environment_then_the_config(
-        monkeypatch) -> None:
-    config = config_from_dict({"lab": {"url": "postgresql://b2@lab/magbench"}})
+        monkeypatch, tmp_path) -> None:
+    ca = a_ca_file(tmp_path)
+    tls = f"?sslmode=verify-full&sslrootcert={quote(str(ca), safe='')}"
+    config = config_from_dict({"lab": {"url": "postgresql://b2@lab/magbench",
+                                       "ca_file": str(ca)}})
     monkeypatch.delenv("MAGBENCH_LAB_URL", raising=False)
-    assert lab_url(config) == "postgresql://b2@lab/magbench"
+    assert lab_url(config) == "postgresql://b2@lab/magbench" + tls
     monkeypatch.setenv("MAGBENCH_LAB_URL", "postgresql://env@lab/magbench")
-    assert lab_url(config) == "postgresql://env@lab/magbench"
-    assert lab_url(config, "postgresql://given@lab/x") == "postgresql://given@lab/x"
+    assert lab_url(config) == "postgresql://env@lab/magbench" + tls
+    assert lab_url(config, "postgresql://given@lab/x") == "postgresql://given@lab/x" + tls
+
+
+@pytest.mark.parametrize("url", ["postgresql://b2@/magbench",
+                                 "postgresql://b2@/magbench?host=/run/postgresql",
+                                 "postgresql:///magbench?host=%2Ftmp&sslmode=disable"])
+def test_the_local_socket_needs_no_tls(url, monkeypatch) -> None:
+    monkeypatch.delenv("PGHOST", raising=False)
+    monkeypatch.delenv("PGHOSTADDR", raising=False)
+    assert with_tls(url, None) == url
+
+
+@pytest.mark.parametrize("url, ca, message", [
+    ("postgresql://b2@lab/magbench", None, "set [lab] ca_file"),
+    ("postgresql://b2@/magbench?host=lab,/tmp", None, "set [lab] ca_file"),
+    ("postgresql://b2@/magbench?hostaddr=10.0.0.5", None, "set [lab] ca_file"),
+    ("postgresql://b2@lab/magbench?sslmode=verify-ca", "ca", "sslmode=verify-ca is refused"),
+    ("postgresql://b2@lab/magbench", "/nonexistent/ca.pem", "no such file")])
+def test_the_network_takes_verify_full_against_an_existing_ca_file(url, ca, message,
+                                                                   tmp_path) -> None:
+    ca_file = str(a_ca_file(tmp_path)) if ca == "ca" else ca
+    with pytest.raises(UserInputError, match=re.escape(message)):
+        with_tls(url, ca_file)
+
+
+def test_pghost_in_the_environment_counts_as_the_network(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv("PGHOST", "lab-db")
+    with pytest.raises(UserInputError, match="set \\[lab\\] ca_file"):
+        with_tls("postgresql://b2@/magbench", None)
 
 
 @pytest.mark.parametrize("url", ["postgresql://b2:secret@lab/magbench",
