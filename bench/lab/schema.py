@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+from bench import __version__
 from bench.errors import UserInputError
 from bench.lab.connection import connect, lab_errors
 from bench.lab.roles import ROLES_STEP, roles_statements, unguarded_tables
@@ -112,6 +113,9 @@ class LabMigration:
     version: int
     description: str
     statements: tuple[str, ...]
+    # True: a client of the version before reads and writes this one as before (nothing it
+    # writes changed shape); the schema records from which version on clients may write
+    compatible: bool = False
 
 
 def _v1() -> LabMigration:
@@ -154,32 +158,42 @@ def _v1() -> LabMigration:
 
 @cache
 def migrations() -> tuple[LabMigration, ...]:
-    return (_v1(), LabMigration(2, ROLES_STEP, roles_statements(MIRRORED)))
+    # the roles change who may do what, not what a client writes: compatible
+    return (_v1(), LabMigration(2, ROLES_STEP, roles_statements(MIRRORED), compatible=True))
 
 
 def lab_schema_version() -> int:
     return migrations()[-1].version
 
 
-def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
-    """Create or upgrade the lab schema in one transaction under an advisory lock;
-    returns (version before, version after)."""
-    known = lab_schema_version()
+def migrate(url: str, timeout_s: float = 10.0, *, target: int | None = None
+            ) -> tuple[int, int]:
+    """Create or upgrade the lab schema (to ``target``, default the newest this client
+    knows) in one transaction under an advisory lock; returns (version before, after).
+
+    Each version applied is a row of ``magbench_schema`` with the magbench that applied it
+    and ``writers_from``, the oldest schema version whose clients may still write it."""
+    known = lab_schema_version() if target is None else target
     with lab_errors(url), connect(url, timeout_s) as conn:
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (ADVISORY_LOCK,))
         conn.execute("""CREATE TABLE IF NOT EXISTS magbench_schema (
             version integer PRIMARY KEY, description text NOT NULL,
             applied_at timestamptz NOT NULL DEFAULT now(),
             applied_by text NOT NULL DEFAULT current_user)""")
+        for column in ("magbench_version text", "writers_from integer"):  # since v2
+            conn.execute(f"ALTER TABLE magbench_schema ADD COLUMN IF NOT EXISTS {column}")
         before = _version(conn)
-        if before > known:
-            raise UserInputError(_too_new(before, known))
+        if before > lab_schema_version():
+            raise UserInputError(_too_new(conn, before, lab_schema_version()))
+        writers = _applied(conn, before)[1] or before
         for step in migrations():
-            if step.version > before:
+            if before < step.version <= known:
                 for statement in step.statements:
                     conn.execute(statement)
-                conn.execute("INSERT INTO magbench_schema (version, description) VALUES "
-                             "(%s, %s)", (step.version, step.description))
+                writers = writers if step.compatible else step.version
+                conn.execute("INSERT INTO magbench_schema (version, description, "
+                             "magbench_version, writers_from) VALUES (%s, %s, %s, %s)",
+                             (step.version, step.description, __version__, writers))
         _refuse_unguarded(conn)
         conn.commit()
     return before, max(before, known)
@@ -199,26 +213,52 @@ def _version(conn: Any) -> int:
     return int(row[0])
 
 
-def _too_new(found: int, known: int) -> str:
-    return (f"the lab store's schema is v{found}, newer than this magbench knows (v{known}); "
-            "install the magbench version the lab runs")
+def _applied(conn: Any, version: int) -> tuple[str | None, int | None]:
+    """The magbench that applied ``version`` and its ``writers_from`` (None: unrecorded,
+    as before v2)."""
+    if version == 0 or conn.execute(
+            "SELECT 1 FROM information_schema.columns WHERE table_name = 'magbench_schema' "
+            "AND column_name = 'writers_from'").fetchone() is None:
+        return None, None
+    row = conn.execute("SELECT magbench_version, writers_from FROM magbench_schema WHERE "
+                       "version = %s", (version,)).fetchone()
+    return (None, None) if row is None else (row[0], row[1])
+
+
+def _install(magbench: str | None, default: str) -> str:
+    return f"install magbench {magbench}" if magbench else default
+
+
+def _too_new(conn: Any, found: int, known: int) -> str:
+    magbench, _ = _applied(conn, found)
+    return (f"the lab store's schema is v{found}, newer than this magbench {__version__} "
+            f"writes (v{known}); " + _install(magbench, "install the magbench the lab runs")
+            + " (or newer) on this bench")
 
 
 def check_version(conn: Any) -> int:
-    """Refuse (one line) a lab store this client cannot read or write: none, older (run
-    ``magbench lab migrate``) or newer (install a newer magbench)."""
+    """The lab store's schema version, when this client may read and write it; refused in
+    one line that says what to do: none (run ``magbench lab migrate``), older (migrate the
+    lab, or install the magbench that made it) or newer in a way this client cannot write
+    (install the magbench that migrated it).  A newer schema whose steps since this client's
+    version are all compatible (``writers_from``) is used as it is."""
     known = lab_schema_version()
-    row = conn.execute("SELECT to_regclass('magbench_schema')").fetchone()
-    found = _version(conn) if row[0] is not None else 0
-    conn.rollback()  # leave no transaction open for the caller's own
+    try:
+        row = conn.execute("SELECT to_regclass('magbench_schema')").fetchone()
+        found = _version(conn) if row[0] is not None else 0
+        magbench, writers_from = _applied(conn, found)
+        if found > known and (writers_from is None or writers_from > known):
+            raise UserInputError(_too_new(conn, found, known))
+    finally:
+        conn.rollback()  # leave no transaction open for the caller's own
     if found == 0:
         raise UserInputError("the lab store has no magbench schema yet; create it with "
                              "`magbench lab migrate --url URL`")
     if found < known:
         raise UserInputError(f"the lab store's schema is v{found}, older than this "
-                             f"magbench's v{known}; upgrade it with `magbench lab migrate`")
-    if found > known:
-        raise UserInputError(_too_new(found, known))
+                             f"magbench's v{known}; upgrade it with `magbench lab migrate`, "
+                             "or " + _install(magbench, "install the magbench the lab runs")
+                             + " on this bench")
     return found
 
 

@@ -62,7 +62,8 @@ def test_a_client_newer_than_the_lab_schema_is_told_to_migrate(lab_url, monkeypa
     monkeypatch.setattr(schema, "lab_schema_version", lambda: 3)  # a client of schema v3
     with psycopg.connect(lab_url) as conn, pytest.raises(
             UserInputError, match=r"^the lab store's schema is v2, older than this "
-                                  r"magbench's v3; upgrade it with `magbench lab migrate`$"):
+                                  r"magbench's v3; upgrade it with `magbench lab migrate`, "
+                                  r"or install magbench \S+ on this bench$"):
         check_version(conn)
 
 
