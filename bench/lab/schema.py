@@ -166,14 +166,13 @@ def lab_schema_version() -> int:
     return migrations()[-1].version
 
 
-def migrate(url: str, timeout_s: float = 10.0, *, target: int | None = None
-            ) -> tuple[int, int]:
-    """Create or upgrade the lab schema (to ``target``, default the newest this client
-    knows) in one transaction under an advisory lock; returns (version before, after).
+def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
+    """Create or upgrade the lab schema in one transaction under an advisory lock; returns
+    (version before, version after).
 
     Each version applied is a row of ``magbench_schema`` with the magbench that applied it
     and ``writers_from``, the oldest schema version whose clients may still write it."""
-    known = lab_schema_version() if target is None else target
+    known = lab_schema_version()
     with lab_errors(url), connect(url, timeout_s) as conn:
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (ADVISORY_LOCK,))
         conn.execute("""CREATE TABLE IF NOT EXISTS magbench_schema (
@@ -183,11 +182,11 @@ def migrate(url: str, timeout_s: float = 10.0, *, target: int | None = None
         for column in ("magbench_version text", "writers_from integer"):  # since v2
             conn.execute(f"ALTER TABLE magbench_schema ADD COLUMN IF NOT EXISTS {column}")
         before = _version(conn)
-        if before > lab_schema_version():
-            raise UserInputError(_too_new(conn, before, lab_schema_version()))
+        if before > known:
+            raise UserInputError(_too_new(conn, before, known))
         writers = _applied(conn, before)[1] or before
         for step in migrations():
-            if before < step.version <= known:
+            if step.version > before:
                 for statement in step.statements:
                     conn.execute(statement)
                 writers = writers if step.compatible else step.version
