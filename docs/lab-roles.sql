@@ -17,6 +17,8 @@ ALTER ROLE magbench_approver SET idle_in_transaction_session_timeout = '60s';
 
 ALTER ROLE magbench_auditor SET idle_in_transaction_session_timeout = '60s';
 
+DO $$ BEGIN IF NOT pg_has_role(current_user, 'magbench_owner', 'MEMBER') THEN EXECUTE format('GRANT magbench_owner TO %I', current_user); END IF; END $$;
+
 DO $$ BEGIN EXECUTE format('ALTER DATABASE %I SET idle_in_transaction_session_timeout = %L', current_database(), '60s'); EXECUTE format('REVOKE ALL ON DATABASE %I FROM PUBLIC', current_database()); EXECUTE format('GRANT CONNECT ON DATABASE %I TO magbench_bench, magbench_approver, magbench_auditor', current_database()); EXECUTE format('GRANT TEMPORARY ON DATABASE %I TO magbench_bench', current_database()); END $$;
 
 REVOKE ALL ON SCHEMA public FROM PUBLIC;

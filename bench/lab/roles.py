@@ -109,6 +109,10 @@ def roles_statements(mirrored: tuple[str, ...]) -> tuple[str, ...]:
         *(_create_role(r) for r in (OWNER, *GROUPS)),
         *(f"ALTER ROLE {r} SET idle_in_transaction_session_timeout = '{IDLE_TIMEOUT}'"
           for r in (OWNER, *GROUPS)),
+        # the DBA who migrates (a CREATEROLE login owning the database, or a superuser)
+        # acts as the owner for DDL: it hands the tables over and runs later steps
+        f"DO $$ BEGIN IF NOT pg_has_role(current_user, '{OWNER}', 'MEMBER') THEN "
+        f"EXECUTE format('GRANT {OWNER} TO %I', current_user); END IF; END $$",
         "DO $$ BEGIN EXECUTE format('ALTER DATABASE %I SET "
         f"idle_in_transaction_session_timeout = %L', current_database(), '{IDLE_TIMEOUT}'); "
         "EXECUTE format('REVOKE ALL ON DATABASE %I FROM PUBLIC', current_database()); "

@@ -12,11 +12,11 @@ from typing import Any
 import psycopg
 import pytest
 from helpers.lab_bench import assert_lab_equals_journal, record_run, test_sealer, write_config
-from helpers.lab_logins import logins
+from helpers.lab_logins import as_login, logins
 
 from bench.app import cli
 from bench.lab.roles import APPROVER_TABLES, BENCH_TABLES, scram_verifier, unguarded_tables
-from bench.lab.schema import mirror_columns
+from bench.lab.schema import lab_schema_version, migrate, mirror_columns
 from bench.store import Store
 
 pytestmark = pytest.mark.postgres
@@ -184,3 +184,35 @@ def test_a_migration_that_leaves_a_table_unguarded_is_not_committed(lab, monkeyp
         schema.migrate(lab["admin"])
     with psycopg.connect(lab["admin"]) as conn:
         assert conn.execute("SELECT to_regclass('forgotten')").fetchone()[0] is None
+
+
+def test_a_dba_without_superuser_migrates_and_adds_logins(pg, tmp_path) -> None:
+    """The lab's DBA: a CREATEROLE login that owns the database, no superuser."""
+    with psycopg.connect(pg.url(), autocommit=True) as conn:
+        conn.execute("DROP ROLE IF EXISTS magbench_dba_t")
+        conn.execute("CREATE ROLE magbench_dba_t LOGIN CREATEROLE")
+        conn.execute('CREATE DATABASE "dba_lab" OWNER magbench_dba_t')
+    dba = as_login(pg.url("dba_lab"), "magbench_dba_t")
+    try:
+        assert migrate(dba)[0] == 0
+        with logins(pg, dba, tmp_path) as add:
+            auditor = add("auditor", "dba_qa")
+            with psycopg.connect(auditor) as conn:
+                [(n,)] = conn.execute("SELECT count(*) FROM magbench_schema").fetchall()
+                assert n == lab_schema_version()
+        with psycopg.connect(dba) as conn:
+            assert unguarded_tables(conn) == []
+            [(setting,)] = conn.execute(
+                "SELECT setconfig FROM pg_db_role_setting s JOIN pg_database d ON d.oid = "
+                "s.setdatabase WHERE d.datname = 'dba_lab' AND s.setrole = 0").fetchall()
+            assert setting == ["idle_in_transaction_session_timeout=60s"]
+            [(acl,)] = conn.execute("SELECT datacl::text FROM pg_database WHERE datname = "
+                                    "'dba_lab'").fetchall()
+            grants = acl.strip("{}").split(",")
+            assert not [g for g in grants if g.startswith("=")]  # nothing for PUBLIC
+            assert "magbench_bench=Tc/magbench_dba_t" in grants
+    finally:
+        with psycopg.connect(pg.url(), autocommit=True) as conn:
+            conn.execute('DROP DATABASE IF EXISTS "dba_lab" WITH (FORCE)')
+            conn.execute("REVOKE magbench_owner FROM magbench_dba_t")
+            conn.execute("DROP ROLE IF EXISTS magbench_dba_t")
