@@ -8,8 +8,10 @@ times with row-level security as ``lab migrate`` sets it and as many times with 
 disabled on every table (the same login, grants and triggers), alternating, each into a
 database cloned from one template.  The figure is the ratio of the median push times
 (the whole sync: COPY, INSERT … ON CONFLICT, the verification on the lab copy, the
-arrival), and of the server's time for the one statement the policy checks row by row:
-the run's samples inserted again under new ids (``INSERT … SELECT``, rolled back).  The
+arrival), and of the one statement the policy checks row by row, timed alone: the run's
+samples inserted again under new ids (``INSERT … SELECT``, rolled back) with the samples'
+policy on and off, alternating, in one database and session (less exposed to the
+machine's other load than whole pushes into different databases).  The
 server is the tests' throwaway one (``tests/helpers/postgres.py``) on this machine,
 sharing its cores.
 """
@@ -45,9 +47,8 @@ LOGIN = "magbench_bench_rl"
 
 
 def push(pg: object, folder: Path, journal: Path, template: str, rls: bool, n: int) -> tuple[
-        float, int, float]:
-    """One push into a fresh lab database; (seconds, rows sent, seconds of the server's
-    INSERT of the run's samples again under new ids: the statement the policy checks)."""
+        float, int, str]:
+    """One push into a fresh lab database; (seconds, rows sent, the database's URL)."""
     admin_url = pg.new_database(template)  # type: ignore[attr-defined]
     if not rls:
         with psycopg.connect(admin_url, autocommit=True) as conn:
@@ -60,20 +61,30 @@ def push(pg: object, folder: Path, journal: Path, template: str, rls: bool, n: i
     assert cli.main(["lab", "register", "--config", str(config)]) == 0
     report = sync_once(load_config(config))
     assert len(report.arrived) == 1 and report.arrived[0][1] == "sealed"
-    return report.seconds, report.rows_sent, insert_again(as_login(admin_url, LOGIN))
+    return report.seconds, report.rows_sent, admin_url
 
 
-def insert_again(url: str) -> float:
-    """The samples inserted a second time under new ids (rolled back), timed alone."""
-    with psycopg.connect(url) as conn:
+def paired_inserts(admin_url: str, repeats: int) -> dict[bool, list[float]]:
+    """The run's samples inserted again under new ids by the bench's login (rolled back),
+    ``repeats`` times with the samples' row-level security on and as many off, alternating
+    in one database and one session: the statement the policy checks, timed alone."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    with psycopg.connect(admin_url, autocommit=True) as admin, \
+            psycopg.connect(as_login(admin_url, LOGIN)) as conn:
         conn.execute("CREATE TEMP TABLE again AS SELECT * FROM samples")
         conn.execute("UPDATE again SET id = id + 1000000000")  # a temporary table's
-        start = time.perf_counter()
-        inserted = conn.execute("INSERT INTO samples SELECT * FROM again").rowcount
-        seconds = time.perf_counter() - start
-        conn.rollback()
-    assert inserted > 0
-    return seconds
+        conn.commit()
+        for n in range(2 * repeats):
+            rls = n % 2 == 0
+            admin.execute(f"ALTER TABLE samples {'ENABLE' if rls else 'DISABLE'} ROW LEVEL "
+                          "SECURITY")
+            start = time.perf_counter()
+            inserted = conn.execute("INSERT INTO samples SELECT * FROM again").rowcount
+            times[rls].append(time.perf_counter() - start)
+            conn.rollback()
+            assert inserted > 0
+        admin.execute("ALTER TABLE samples ENABLE ROW LEVEL SECURITY")
+    return times
 
 
 def main() -> int:
@@ -96,16 +107,18 @@ def main() -> int:
         with psycopg.connect(pg.url("rls_template")) as conn:
             add_login(conn, "bench", CODE, folder / "rl.pgpass", "rls_template")
         times: dict[bool, list[float]] = {True: [], False: []}
-        inserts: dict[bool, list[float]] = {True: [], False: []}
-        rows = 0
+        rows, last = 0, ""
         for n in range(args.repeats):
             for rls in (False, True):
-                seconds, rows, insert = push(pg, folder, journal, "rls_template", rls, n)
+                seconds, rows, last = push(pg, folder, journal, "rls_template", rls, n)
                 times[rls].append(seconds)
-                inserts[rls].append(insert)
                 print(f"push {n + 1} {'with' if rls else 'without'} row-level security: "
-                      f"{rows} rows in {seconds:.2f} s ({rows / seconds:.0f} rows/s); the "
-                      f"samples' INSERT alone {insert:.2f} s", flush=True)
+                      f"{rows} rows in {seconds:.2f} s ({rows / seconds:.0f} rows/s)",
+                      flush=True)
+        inserts = paired_inserts(last, args.repeats)
+        for rls in (True, False):
+            print(f"the samples' INSERT {'with' if rls else 'without'} row-level security: "
+                  + ", ".join(f"{t:.2f}" for t in inserts[rls]) + " s")
         with_rls, without = (statistics.median(times[k]) for k in (True, False))
         ins_rls, ins_plain = (statistics.median(inserts[k]) for k in (True, False))
         print(f"median push: {without:.2f} s without, {with_rls:.2f} s with row-level "
