@@ -11,9 +11,11 @@ approver or an auditor its own login.
   actions and approved files (``APPROVER_TABLES``).
 - ``magbench_auditor``: read only.
 
-Append-only for all: nobody holds UPDATE, DELETE or TRUNCATE (the owner's own are revoked
-too), and triggers refuse them even for the owner (only a superuser who drops the triggers
-gets past: that is the DBA's audit trail, not the application's).  Every role, and the lab
+Append-only for all: no login holds UPDATE, DELETE or TRUNCATE, the owner's own are
+revoked too (but UPDATE of ``store_uid`` on the tables foreign keys refer to, which
+PostgreSQL's reference checks need: ``guard_table``), and a trigger on every table refuses
+them even for the owner and a superuser (only one who disables the triggers gets past:
+that is the DBA's audit trail, not the application's).  Every role, and the lab
 database itself, ends an idle transaction after ``IDLE_TIMEOUT``.
 
 A later migration that adds a table calls ``guard_table`` (owner, append-only, readers)
@@ -63,8 +65,8 @@ END $$"""
 
 
 def _create_role(name: str) -> str:
-    """A group role without login, created once per cluster (roles are shared by every
-    database on the server), its idle transactions ended."""
+    """A role without login, created once per server (roles are shared by every database
+    on it; what a role may do is granted database by database)."""
     return (f"DO $$ BEGIN IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = '{name}') "
             f"THEN CREATE ROLE {name} NOLOGIN; END IF; END $$")
 
