@@ -24,8 +24,10 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+from bench import __version__
 from bench.errors import UserInputError
 from bench.lab.connection import connect, lab_errors
+from bench.lab.roles import ROLES_STEP, roles_statements, unguarded_tables
 from bench.store.schema import MIGRATIONS as JOURNAL_MIGRATIONS
 
 # the journal's tables a run's push carries, in the order a run is pushed
@@ -111,6 +113,9 @@ class LabMigration:
     version: int
     description: str
     statements: tuple[str, ...]
+    # True: a client of the version before reads and writes this one as before (nothing it
+    # writes changed shape); the schema records from which version on clients may write
+    compatible: bool = False
 
 
 def _v1() -> LabMigration:
@@ -216,7 +221,10 @@ def _lab_certificates() -> LabMigration:
 
 @cache
 def migrations() -> tuple[LabMigration, ...]:
-    return (_v1(), _lab_certificates())
+    # the roles change who may do what, not what a client writes: compatible; they come
+    # after the certificates' step, whose tables they guard and grant too
+    return (_v1(), _lab_certificates(),
+            LabMigration(3, ROLES_STEP, roles_statements(MIRRORED), compatible=True))
 
 
 def lab_schema_version() -> int:
@@ -224,8 +232,11 @@ def lab_schema_version() -> int:
 
 
 def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
-    """Create or upgrade the lab schema in one transaction under an advisory lock;
-    returns (version before, version after)."""
+    """Create or upgrade the lab schema in one transaction under an advisory lock; returns
+    (version before, version after).
+
+    Each version applied is a row of ``magbench_schema`` with the magbench that applied it
+    and ``writers_from``, the oldest schema version whose clients may still write it."""
     known = lab_schema_version()
     with lab_errors(url), connect(url, timeout_s) as conn:
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (ADVISORY_LOCK,))
@@ -233,17 +244,32 @@ def migrate(url: str, timeout_s: float = 10.0) -> tuple[int, int]:
             version integer PRIMARY KEY, description text NOT NULL,
             applied_at timestamptz NOT NULL DEFAULT now(),
             applied_by text NOT NULL DEFAULT current_user)""")
+        for column in ("magbench_version text", "writers_from integer"):  # since v2
+            conn.execute(f"ALTER TABLE magbench_schema ADD COLUMN IF NOT EXISTS {column}")
         before = _version(conn)
         if before > known:
-            raise UserInputError(_too_new(before, known))
+            raise UserInputError(_too_new(conn, before, known))
+        writers = _applied(conn, before)[1] or before
         for step in migrations():
             if step.version > before:
                 for statement in step.statements:
                     conn.execute(statement)
-                conn.execute("INSERT INTO magbench_schema (version, description) VALUES "
-                             "(%s, %s)", (step.version, step.description))
+                writers = writers if step.compatible else step.version
+                conn.execute("INSERT INTO magbench_schema (version, description, "
+                             "magbench_version, writers_from) VALUES (%s, %s, %s, %s)",
+                             (step.version, step.description, __version__, writers))
+        _refuse_unguarded(conn)
         conn.commit()
     return before, max(before, known)
+
+
+def _refuse_unguarded(conn: Any) -> None:
+    """A migration that added a table without the roles' append-only guard is not
+    committed (``bench.lab.roles.guard_table``)."""
+    left = unguarded_tables(conn)
+    if left:
+        raise UserInputError(f"lab migration left table(s) {', '.join(left)} without the "
+                             "append-only guard; nothing was changed (a magbench bug)")
 
 
 def _version(conn: Any) -> int:
@@ -251,26 +277,52 @@ def _version(conn: Any) -> int:
     return int(row[0])
 
 
-def _too_new(found: int, known: int) -> str:
-    return (f"the lab store's schema is v{found}, newer than this magbench knows (v{known}); "
-            "install the magbench version the lab runs")
+def _applied(conn: Any, version: int) -> tuple[str | None, int | None]:
+    """The magbench that applied ``version`` and its ``writers_from`` (None: unrecorded,
+    as before v2)."""
+    if version == 0 or conn.execute(
+            "SELECT 1 FROM information_schema.columns WHERE table_name = 'magbench_schema' "
+            "AND column_name = 'writers_from'").fetchone() is None:
+        return None, None
+    row = conn.execute("SELECT magbench_version, writers_from FROM magbench_schema WHERE "
+                       "version = %s", (version,)).fetchone()
+    return (None, None) if row is None else (row[0], row[1])
+
+
+def _install(magbench: str | None, default: str) -> str:
+    return f"install magbench {magbench}" if magbench else default
+
+
+def _too_new(conn: Any, found: int, known: int) -> str:
+    magbench, _ = _applied(conn, found)
+    return (f"the lab store's schema is v{found}, newer than this magbench {__version__} "
+            f"writes (v{known}); " + _install(magbench, "install the magbench the lab runs")
+            + " (or newer) on this bench")
 
 
 def check_version(conn: Any) -> int:
-    """Refuse (one line) a lab store this client cannot read or write: none, older (run
-    ``magbench lab migrate``) or newer (install a newer magbench)."""
+    """The lab store's schema version, when this client may read and write it; refused in
+    one line that says what to do: none (run ``magbench lab migrate``), older (migrate the
+    lab, or install the magbench that made it) or newer in a way this client cannot write
+    (install the magbench that migrated it).  A newer schema whose steps since this client's
+    version are all compatible (``writers_from``) is used as it is."""
     known = lab_schema_version()
-    row = conn.execute("SELECT to_regclass('magbench_schema')").fetchone()
-    found = _version(conn) if row[0] is not None else 0
-    conn.rollback()  # leave no transaction open for the caller's own
+    try:
+        row = conn.execute("SELECT to_regclass('magbench_schema')").fetchone()
+        found = _version(conn) if row[0] is not None else 0
+        magbench, writers_from = _applied(conn, found)
+        if found > known and (writers_from is None or writers_from > known):
+            raise UserInputError(_too_new(conn, found, known))
+    finally:
+        conn.rollback()  # leave no transaction open for the caller's own
     if found == 0:
         raise UserInputError("the lab store has no magbench schema yet; create it with "
                              "`magbench lab migrate --url URL`")
     if found < known:
         raise UserInputError(f"the lab store's schema is v{found}, older than this "
-                             f"magbench's v{known}; upgrade it with `magbench lab migrate`")
-    if found > known:
-        raise UserInputError(_too_new(found, known))
+                             f"magbench's v{known}; upgrade it with `magbench lab migrate`, "
+                             "or " + _install(magbench, "install the magbench the lab runs")
+                             + " on this bench")
     return found
 
 

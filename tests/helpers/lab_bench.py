@@ -16,7 +16,7 @@ from cryptography.x509.oid import NameOID
 
 from bench.integrity.keys import KeySigner
 from bench.lab.schema import column_list, mirror_columns
-from bench.outcomes import Measurement, Verdict
+from bench.outcomes import Measurement
 from bench.ports import Sample
 from bench.store import Store
 
@@ -51,8 +51,7 @@ def record_run(store: Store, samples: int = 50, *, code: str | None = "B2",
                               "rest"))
     store.add_event(ref, "step", "rest", {"samples": samples, "π": 3.14159})
     store.add_result(ref, a_result())
-    store.add_measurement(ref, Measurement("noise m_x", 0.01, "µT", None, 0.05,
-                                           Verdict("pass"), None))
+    store.add_measurement(ref, Measurement("noise m_x", 0.01, "µT", None, 0.05, "pass", None))
     if end:
         store.finish_run(ref, "finished", "done", "pass", sealer=sealer)
     return ref.uid
@@ -73,11 +72,12 @@ def a_result() -> Any:
 
 
 def write_config(folder: Path, store: Path, code: str | None, url: str,
-                 name: str | None = None) -> Path:
+                 name: str | None = None, ca_file: Path | None = None) -> Path:
     path = folder / f"bench-{code or 'none'}.toml"
     station = f'name = "{name or f"Bench {code}"}"\n' + (f'code = "{code}"\n' if code else "")
+    ca = f'ca_file = "{ca_file}"\n' if ca_file else ""
     path.write_text(f'[station]\n{station}\n[store]\npath = "{store}"\n\n'
-                    f'[lab]\nurl = "{url}"\ntimeout_s = 3\n', encoding="utf-8")
+                    f'[lab]\nurl = "{url}"\ntimeout_s = 3\n{ca}', encoding="utf-8")
     return path
 
 
@@ -116,3 +116,18 @@ def _of_running(table: str, row: tuple[Any, ...], running: set[int]) -> bool:
     if "run_id" in names:
         return row[names.index("run_id")] in running
     return False
+
+
+def past_the_guard(conn: Any) -> None:
+    """A superuser's session whose triggers do not fire (``session_replication_role``):
+    the one way past the lab's append-only guard, for the tests that edit a lab row as a
+    rogue DBA would."""
+    conn.execute("SET session_replication_role = replica")
+
+
+def a_ca_file(folder: Path) -> Path:
+    """A CA certificate file, for a configuration that points at a lab over the network
+    (which takes TLS against the lab's CA) where no server answers."""
+    from helpers.tls import make_ca, write_cert
+
+    return write_cert(make_ca().cert, folder / "lab-ca.pem")

@@ -67,3 +67,10 @@ def issue_args(lab: dict[str, Any], config: Path, out: Path) -> list[str]:
     return ["certificate", "issue", lab["runs"]["as_left"], "--customer", "Drillco Ltd",
             "--received", dt.date.today().isoformat(), "--config", str(config),
             "--out", str(out)]
+
+
+def office_config(folder: Path, url: str) -> Path:
+    """An office PC's configuration: only the lab's URL (its keys come with --keys)."""
+    path = folder / "office.toml"
+    path.write_text(f'[lab]\nurl = "{url}"\ntimeout_s = 3\n', encoding="utf-8")
+    return path

@@ -14,7 +14,13 @@ from pathlib import Path
 import psycopg
 import pytest
 from helpers.approval_lab import lab  # noqa: F401 (the module-scoped fixture)
-from helpers.lab_certificates import bench_config, copy_journal, issue_args, join_bench
+from helpers.lab_certificates import (
+    bench_config,
+    copy_journal,
+    issue_args,
+    join_bench,
+    office_config,
+)
 
 from bench.app import cli
 
@@ -146,13 +152,6 @@ def test_the_servers_date_is_used_and_the_benchs_offset_recorded(
     assert bench_time[:10] == (server_today + dt.timedelta(days=days)).isoformat()
     assert f'"issued": "{server_today.isoformat()}"' in document
     assert number.startswith(f"TCL-{server_today.year}-")
-
-
-def office_config(folder: Path, url: str) -> Path:
-    """An office PC's configuration: only the lab's URL (its keys come with --keys)."""
-    path = folder / "office.toml"
-    path.write_text(f'[lab]\nurl = "{url}"\ntimeout_s = 3\n', encoding="utf-8")
-    return path
 
 
 def test_an_office_pc_approves_a_benchs_draft_and_verify_passes_there_and_on_the_bench(

@@ -64,7 +64,7 @@ def test_a_client_newer_than_the_lab_schema_is_told_to_migrate(lab_url, monkeypa
     with psycopg.connect(lab_url) as conn, pytest.raises(
             UserInputError, match=rf"^the lab store's schema is v{known}, older than this "
                                   rf"magbench's v{known + 1}; upgrade it with `magbench lab "
-                                  r"migrate`$"):
+                                  r"migrate`, or install magbench \S+ on this bench$"):
         check_version(conn)
 
 
@@ -79,5 +79,5 @@ def test_two_migrations_at_once_create_the_schema_once(pg) -> None:
         t.start()
     for t in threads:
         t.join()
-    known = lab_schema_version()
-    assert sorted(results) == [(0, known), (known, known)]
+    v = lab_schema_version()
+    assert sorted(results) == [(0, v), (v, v)]

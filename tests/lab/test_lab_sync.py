@@ -9,7 +9,14 @@ from typing import Any
 
 import psycopg
 import pytest
-from helpers.lab_bench import assert_lab_equals_journal, record_run, test_sealer, write_config
+from helpers.lab_bench import (
+    a_ca_file,
+    assert_lab_equals_journal,
+    past_the_guard,
+    record_run,
+    test_sealer,
+    write_config,
+)
 
 from bench.app import cli
 from bench.store import Store
@@ -93,6 +100,7 @@ def test_the_lab_view_lists_and_shows_arrived_runs_with_their_station(bench, cap
 def test_an_edited_lab_row_shows_as_tampered(bench, capsys) -> None:
     magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
     with psycopg.connect(bench["url"], autocommit=True) as conn:
+        past_the_guard(conn)
         conn.execute("UPDATE samples SET mx = mx + 1e-6 WHERE id = (SELECT min(id) FROM "
                      "samples)")
     code, out, _ = magbench(capsys, "show", bench["uids"][0], "--station", "B2",
@@ -118,7 +126,8 @@ def test_a_refused_port_is_exit_4_in_one_line(bench, capsys, tmp_path) -> None:
         port = s.getsockname()[1]
     (tmp_path / "x").mkdir()
     config = write_config(tmp_path / "x", bench["path"], "B2",
-                          f"postgresql://bench@127.0.0.1:{port}/lab")
+                          f"postgresql://bench@127.0.0.1:{port}/lab",
+                          ca_file=a_ca_file(tmp_path))
     code, out, err = magbench(capsys, "sync", "--once", "--config", str(config))
     assert code == 4 and out == "" and err.count("\n") == 1
     assert err.startswith("magbench: lab store unreachable: cannot reach the lab store at "

@@ -13,7 +13,14 @@ from typing import Any
 
 import psycopg
 import pytest
-from helpers.lab_bench import assert_lab_equals_journal, record_run, test_sealer, write_config
+from helpers.lab_bench import (
+    a_ca_file,
+    assert_lab_equals_journal,
+    past_the_guard,
+    record_run,
+    test_sealer,
+    write_config,
+)
 
 from bench.app import cli
 from bench.app.sync_commands import sync_once
@@ -131,7 +138,7 @@ def test_a_run_recorded_while_the_lab_is_unreachable_syncs_later(bench, tmp_path
         port = s.getsockname()[1]
     (tmp_path / "down").mkdir()
     down = write_config(tmp_path / "down", bench["path"], "B2",
-                        f"postgresql://bench@127.0.0.1:{port}/lab")
+                        f"postgresql://bench@127.0.0.1:{port}/lab", ca_file=a_ca_file(tmp_path))
     with Store.open(bench["path"]) as store:  # the bench records regardless
         bench["uids"].append(record_run(store, 20, sealer=bench["sealer"]))
     assert cli.main(["sync", "--once", "--config", str(down)]) == 4
@@ -150,7 +157,8 @@ def test_a_server_that_accepts_and_never_answers_is_given_up_on(bench, tmp_path,
     accepting.start()
     (tmp_path / "silent").mkdir()
     config = write_config(tmp_path / "silent", bench["path"], "B2",
-                          f"postgresql://bench@127.0.0.1:{silent.getsockname()[1]}/lab")
+                          f"postgresql://bench@127.0.0.1:{silent.getsockname()[1]}/lab",
+                          ca_file=a_ca_file(tmp_path))
     start = time.monotonic()
     try:
         assert cli.main(["sync", "--once", "--config", str(config)]) == 4
@@ -191,6 +199,7 @@ def test_an_edited_lab_row_of_a_half_pushed_run_stops_the_sync(bench) -> None:
     with pytest.raises(KeyboardInterrupt):
         sync_once(_cfg(bench), chunk_rows=CHUNK, on_chunk=stop)
     with psycopg.connect(bench["url"], autocommit=True) as conn:
+        past_the_guard(conn)
         [(sid,)] = conn.execute("SELECT min(id) FROM samples").fetchall()
         conn.execute("UPDATE samples SET mz = mz + 1e-9 WHERE id = %s", (sid,))
     with pytest.raises(LabConflict, match=rf"^samples \(store_uid {bench['store_uid']}, id "
