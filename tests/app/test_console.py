@@ -76,27 +76,32 @@ def test_a_sweep_launched_from_the_form_answers_its_prompts_and_the_bar_advances
     scenario(run)
 
 
+def message(app: Any) -> str:
+    """The console's message line as shown."""
+    return str(main(app, "#message").render())
+
+
 @pytest.mark.slow
 def test_the_form_refuses_a_bad_value_and_a_missing_operator_before_anything_moves(
         tmp_path: Path) -> None:
     async def run() -> None:
         app = make_app(tmp_path)
         async with app.run_test(size=(80, 24)) as pilot:
-            await wait_for(pilot, lambda: app.session.open)
+            # the bench's "connected" line comes after the session is open: wait for it, or
+            # it overwrites the refusal below
+            await wait_for(pilot, lambda: app.session.open and "connected" in message(app))
             form = main(app, "#launcher")
             form.select("azimuth-sweep")
             await pilot.pause()
             await pilot.press("f5")
-            await pilot.pause()
-            assert "operator: type your name" in str(main(app, "#message").render())
+            await wait_for(pilot, lambda: "operator: type your name" in message(app))
             main(app, "#operator", Input).value = "Ada"
             form.set_value("rate_deg_s", "nan")
             await pilot.pause()
             assert main(app, "#param-rate_deg_s").has_class("-invalid")
             await pilot.press("f5")
-            await pilot.pause()
-            text = str(main(app, "#message").render())
-            assert "rate_deg_s=nan: must be a finite number" in text
+            await wait_for(pilot, lambda: "rate_deg_s=nan: must be a finite number"
+                           in message(app))
             assert not isinstance(app.screen, ConfirmScreen) and not app.session.busy
             assert not Path(tmp_path / "s.sqlite").exists() or not Store.open(
                 tmp_path / "s.sqlite").list_runs(1)
