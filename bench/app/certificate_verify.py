@@ -93,7 +93,12 @@ def read_pdf(path: Path) -> bytes:
 
 def verify_certificate(path: Path, keys: KeyStore, store: Store | None) -> Verification:
     """All checks of one certificate PDF (``store`` None: there is no store to check)."""
-    data = read_pdf(path)
+    return verify_pdf(read_pdf(path), path, keys, store)
+
+
+def verify_pdf(data: bytes, path: Path, keys: KeyStore, store: Any) -> Verification:
+    """The checks of a PDF's bytes (``path``: its name in the messages); ``store`` is any
+    run reader with certificates (the journal, the lab store's view of one bench)."""
     result = Verification(path)
     ca = keys.ca_certificate()
     signature = check_pdf_signature(data, ca, keys.trust_at)
@@ -153,7 +158,7 @@ def _check_store(result: Verification, store: Store, record: dict[str, Any], sha
     try:
         cert = store.certificate(number)
     except UserInputError:
-        result.missing(f"store: no certificate {number} in {store.path}")
+        result.missing(f"store: no certificate {number} in {_where(store)}")
         return
     approval = cert.action("approve")
     if approval is None:
@@ -186,7 +191,7 @@ def _check_run(result: Verification, store: Store, run: dict[str, Any],
     try:
         store.get_run(uid)
     except UserInputError:
-        result.missing(f"{role} run {uid}: not in {store.path}")
+        result.missing(f"{role} run {uid}: not in {_where(store)}")
         return
     status = verify_run(store, uid, keys.trust_at)
     seal = store.seal(uid)
@@ -218,3 +223,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
             print(f"{state:7} {text}")
         print(result.summary())
     return result.exit_code
+
+
+def _where(store: Any) -> str:
+    """The store as the messages name it: the journal's path, or the lab store."""
+    return str(getattr(store, "path", None) or "the lab store")

@@ -25,6 +25,7 @@ from bench.app import (
     store_commands,
     sync_commands,
     tool_commands,
+    web_commands,
 )
 from bench.app.arguments import EXIT_TERMINATED, EXIT_USAGE, OneLineParser
 from bench.app.nightly import campaign
@@ -43,7 +44,7 @@ EXIT_DEVICE, EXIT_INTERRUPTED = 4, 130
 # Each command module declares its own subcommands; this order is the order of `--help`.
 COMMAND_MODULES = (calibrate_commands, sim_commands, runner, store_commands, report_commands,
                    certificate_commands, config_commands, console, demo, campaign,
-                   key_commands, tool_commands, lab_commands, sync_commands)
+                   key_commands, tool_commands, lab_commands, sync_commands, web_commands)
 
 
 def build_parser() -> OneLineParser:

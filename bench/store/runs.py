@@ -25,6 +25,8 @@ from bench.store.schema import (
 if TYPE_CHECKING:
     pass
 
+from dataclasses import dataclass
+
 from bench.store.files import RunKey, StoreError, StoreFile, _json, _now, _space_hint
 
 INTERRUPTED_OUTCOME = "the process ended without closing the run (killed or crashed)"
@@ -172,6 +174,19 @@ class Runs(StoreFile):
         return [run_from_row(r) for r in self._query(
             self._RUN_SQL + " ORDER BY r.id DESC LIMIT ?", (limit,))]
 
+    def find_runs(self, where: RunFilter, offset: int, limit: int) -> tuple[list[Run], int]:
+        """One page of the runs ``where`` selects, newest first, and how many it selects
+        (the web pages' list: every value a bound parameter, never SQL text)."""
+        sql, args = where.sql()
+        [(total,)] = self._rows(f"SELECT count(*) FROM runs r WHERE {sql}", args)
+        rows = self._query(self._RUN_SQL + f" WHERE {sql} ORDER BY r.id DESC LIMIT ? OFFSET ?",
+                           (*args, limit, offset)) if total > offset else []
+        return [run_from_row(r) for r in rows], int(total)
+
+    def procedures(self) -> list[str]:
+        """The procedures the store has runs of, by name."""
+        return [r[0] for r in self._rows("SELECT DISTINCT procedure FROM runs ORDER BY 1")]
+
     def latest_run(self, procedure: str | None = None, status: str | None = None,
                    sensor_serial: str | None = None) -> Run | None:
         """The newest run of ``procedure`` with ``status`` on the sub ``sensor_serial``
@@ -190,6 +205,38 @@ class Runs(StoreFile):
         if isinstance(run, Run):
             return run.ref
         return self.get_run(run).ref
+
+
+@dataclass(frozen=True)
+class RunFilter:
+    """Which runs a list shows; None: any.  Dates are ``YYYY-MM-DD`` (UTC), inclusive."""
+
+    station: str | None = None  # the station code the run was recorded under
+    procedure: str | None = None
+    status: str | None = None
+    verdict: str | None = None
+    sub: str | None = None  # the sensor sub's serial
+    since: str | None = None
+    until: str | None = None
+
+    def sql(self) -> tuple[str, tuple[Any, ...]]:
+        """The WHERE clause (over ``runs r``) and its parameters."""
+        parts, args = ["1"], []
+        for value, clause in (
+                (self.station, f"{STATION_CODE_SQL} = ?"),
+                (self.procedure, "r.procedure = ?"), (self.status, "r.status = ?"),
+                (self.verdict, "r.verdict = ?"), (self.sub, f"{SENSOR_SERIAL_SQL} = ?"),
+                (self.since, "r.started_at >= ?"),
+                (None if self.until is None else f"{self.until}T99", "r.started_at < ?")):
+            if value is not None:
+                parts.append(clause)
+                args.append(value)
+        return " AND ".join(parts), tuple(args)
+
+
+# the expressions the journal's indexes are on (schema V6): keep them identical
+STATION_CODE_SQL = "json_extract(r.bench_config, '$.station.code')"
+SENSOR_SERIAL_SQL = "json_extract(r.devices, '$.sensor.serial')"
 
 
 def run_from_row(r: Any) -> Run:

@@ -1,0 +1,34 @@
+"""The application's state: the source, the templates, the vendored files and the caches."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from jinja2 import Environment, FileSystemLoader, select_autoescape
+from starlette.responses import HTMLResponse
+
+from bench.app.web.auth import PasswordFile
+from bench.app.web.report_cache import ReportCache
+from bench.app.web.source import Source
+
+HERE = Path(__file__).parent
+STATIC_TYPES = {"web.css": "text/css; charset=utf-8",
+                "web.js": "text/javascript; charset=utf-8"}
+
+
+class Web:
+    """The application's state: the source, the templates, the caches."""
+
+    def __init__(self, source: Source, auth: PasswordFile | None = None) -> None:
+        self.source, self.auth = source, auth
+        self.templates = Environment(loader=FileSystemLoader(HERE / "templates"),
+                                     autoescape=select_autoescape(default=True),
+                                     trim_blocks=True, lstrip_blocks=True)
+        self.reports = ReportCache()
+        self.static = {name: (HERE / "static" / name).read_bytes() for name in STATIC_TYPES}
+        self.nightly_dir: Path | None = None  # --nightly DIR
+
+    def page(self, name: str, status: int = 200, **context: Any) -> HTMLResponse:
+        html = self.templates.get_template(name).render(label=self.source.label, **context)
+        return HTMLResponse(html, status_code=status)
