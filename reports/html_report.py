@@ -241,10 +241,11 @@ def _header(store: Store, run: Run) -> str:
     badge = f' <span class="badge {verdict}">{verdict.upper()}</span>' if verdict else ""
     made = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     ro = " (store read-only)" if store.read_only else ""
+    source = getattr(store, "path", None) or "the lab store"  # a LabStore has no file
     return (f"<header><h1>Run {_e(run.uid)}: {_e(run.procedure)}{badge}</h1>"
             f"<p class=\"sub\">{_e(_status(store, run))}</p>"
             f"<p class=\"made\">report made {_e(made)} by magbench {_e(__version__)} from "
-            f"{_e(str(store.path))}{_e(ro)}</p></header>")
+            f"{_e(str(source))}{_e(ro)}</p></header>")
 
 
 def _status(store: Store, run: Run) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -11,8 +12,12 @@ from starlette.responses import HTMLResponse
 from bench.app.web.auth import PasswordFile
 from bench.app.web.report_cache import ReportCache
 from bench.app.web.source import Source
+from bench.config import STATION_CODE_PATTERN
+from bench.lab.reader import lab_uid
+from bench.store import Run
 
 HERE = Path(__file__).parent
+_CODE = re.compile(rf"^{STATION_CODE_PATTERN}$")
 STATIC_TYPES = {"web.css": "text/css; charset=utf-8",
                 "web.js": "text/javascript; charset=utf-8"}
 
@@ -25,6 +30,7 @@ class Web:
         self.templates = Environment(loader=FileSystemLoader(HERE / "templates"),
                                      autoescape=select_autoescape(default=True),
                                      trim_blocks=True, lstrip_blocks=True)
+        self.templates.globals["run_href"] = run_href
         self.reports = ReportCache()
         self.static = {name: (HERE / "static" / name).read_bytes() for name in STATIC_TYPES}
         self.nightly_dir: Path | None = None  # --nightly DIR
@@ -32,3 +38,8 @@ class Web:
     def page(self, name: str, status: int = 200, **context: Any) -> HTMLResponse:
         html = self.templates.get_template(name).render(label=self.source.label, **context)
         return HTMLResponse(html, status_code=status)
+
+
+def run_href(station: str, run: Run) -> str:
+    """A run's page: its uid, with its station in front where the uid lacks it (B2:R-…)."""
+    return f"/runs/{lab_uid(station, run.uid) if _CODE.match(station) else run.uid}"
