@@ -5,8 +5,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
 # The test tiers (README, *Testing*; markers registered in pyproject.toml): a test marked
-# realtime, subprocess or cluster runs serially after the rest, because wall time, a real
-# process or a Dask cluster is its point and two of them at once would race for the cores;
+# realtime, subprocess, cluster or browser runs serially after the rest, because wall time, a
+# real process, a Dask cluster or a real browser is its point and two of them at once would
+# race for the cores;
 # everything else runs on JOBS workers, a file to a worker (--dist loadfile: a file's
 # module-scoped fixtures, e.g. one lock-step run read by many tests, are built once).
 # An unmarked test is the fast tier: tests/conftest.py fails one over 2 CPU-s.
@@ -15,7 +16,7 @@ ARGS     ?=
 PYTEST   = $(BLAS_ONE) $(BIN)/python -m pytest $(ARGS)
 JOBS     ?= 2
 PARALLEL := -n $(JOBS) --dist loadfile
-SERIAL   := realtime or subprocess or cluster
+SERIAL   := realtime or subprocess or cluster or browser
 # One BLAS thread a test process: the xdist workers fill the cores already, and OpenBLAS's
 # own threads on the calibrations' small products only spin (2 CPU-s a wall second on the
 # station and full-attitude fits, no faster).  Set in the environment to override.

@@ -19,7 +19,7 @@ from bench.store import Run
 HERE = Path(__file__).parent
 _CODE = re.compile(rf"^{STATION_CODE_PATTERN}$")
 STATIC_TYPES = {"web.css": "text/css; charset=utf-8",
-                "web.js": "text/javascript; charset=utf-8"}
+                "web.js": "text/javascript; charset=utf-8", "favicon.svg": "image/svg+xml"}
 
 
 class Web:

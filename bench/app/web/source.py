@@ -6,12 +6,14 @@ lab is behind it; ``bench.app.web.lab_source`` is the lab store's."""
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from bench.config import STATION_CODE_PATTERN
 from bench.integrity.chain import ChainStatus, Trust
 from bench.integrity.keys import KeyStore
 from bench.integrity.reader import RunReader
@@ -95,15 +97,17 @@ class JournalSource:
         self.code = self._code()
 
     def _code(self) -> str:
+        """The bench's station code, or its name where it has none (not in the lab)."""
         runs = self.store.list_runs(1)
-        return station_of(runs[0], "-") if runs else "-"
+        return station_of(runs[0], runs[0].station or "this bench") if runs else "this bench"
 
     def _locked(self, fn: Callable[..., Any], *args: Any) -> Any:
         with self._lock:
             return fn(*args)
 
     def stations(self) -> list[str]:
-        return [self.code]
+        """The station codes to filter by (none for a bench without a code)."""
+        return [self.code] if _CODE.match(self.code) else []
 
     def procedures(self) -> list[str]:
         return self._locked(self.store.procedures)
@@ -142,6 +146,9 @@ class JournalSource:
 
     def close(self) -> None:
         self.store.close()
+
+
+_CODE = re.compile(rf"^{STATION_CODE_PATTERN}$")
 
 
 def station_of(run: Run, default: str) -> str:
