@@ -29,6 +29,10 @@ def add_parsers(sub: Subparsers) -> None:
     web.add_argument("--port", type=PORT, default=8080)
     web.add_argument("--auth", type=Path, metavar="FILE",
                      help="users and hashed passwords (HTTP basic auth; serve behind TLS)")
+    web.add_argument("--tls-cert", type=Path, metavar="PEM",
+                     help="serve HTTPS with this certificate (and --tls-key); or put a TLS "
+                          "proxy in front")
+    web.add_argument("--tls-key", type=Path, metavar="PEM", help="the certificate's key")
     web.add_argument("--nightly", type=Path, metavar="DIR",
                      help="the nightly's output folder: its last night's failures and kept "
                           "files on the nightly page")
@@ -55,6 +59,12 @@ def cmd_web(args: argparse.Namespace) -> int:
     if args.hash_password is not None:
         return _hash_password(args.hash_password)
     check_host(args.host, args.auth)
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise UserInputError("give --tls-cert and --tls-key together (or neither, behind a "
+                             "TLS proxy)")
+    for given in (args.tls_cert, args.tls_key):
+        if given is not None and not given.is_file():
+            raise UserInputError(f"{given}: no such file")
     from bench.app.web.auth import PasswordFile
 
     auth = PasswordFile(args.auth) if args.auth is not None else None
@@ -69,9 +79,11 @@ def cmd_web(args: argparse.Namespace) -> int:
         app = create_app(source, auth)
         app.state.web.nightly_dir = args.nightly
         where = f"[{args.host}]" if ":" in args.host else args.host
-        print(f"magbench web: {source.label} on http://{where}:{args.port}/ (read only; "
+        scheme = "https" if args.tls_cert else "http"
+        print(f"magbench web: {source.label} on {scheme}://{where}:{args.port}/ (read only; "
               "Ctrl-C stops)", file=sys.stderr)
-        uvicorn.run(app, host=args.host, port=args.port, access_log=False, log_level="warning")
+        uvicorn.run(app, host=args.host, port=args.port, access_log=False, log_level="warning",
+                    ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
     finally:
         source.close()
     return 0

@@ -158,22 +158,24 @@ class LabStore:
             "SELECT segment FROM samples WHERE store_uid = %(s)s AND run_id = %(r)s AND "
             "segment IS NOT NULL GROUP BY segment ORDER BY min(id)", {"r": self._id(run)})]
 
-    def _sample_query(self, columns: str, run: Any,
-                      segments: str | Sequence[str] | None) -> list[tuple[Any, ...]]:
+    def _sample_query(self, columns: str, run: Any, segments: str | Sequence[str] | None,
+                      stride: int = 1) -> list[tuple[Any, ...]]:
         wanted = None if segments is None else \
             [segments] if isinstance(segments, str) else list(segments)
         return self._tuples(f"SELECT {columns} FROM samples WHERE store_uid = %(s)s AND "
-                            "run_id = %(r)s AND (%(any)s OR segment = ANY(%(seg)s)) ORDER BY id",
-                            {"r": self._id(run), "any": wanted is None, "seg": wanted or []},
-                            binary=True)
+                            "run_id = %(r)s AND (%(any)s OR segment = ANY(%(seg)s)) AND "
+                            "id %% %(stride)s = 0 ORDER BY id",
+                            {"r": self._id(run), "any": wanted is None, "seg": wanted or [],
+                             "stride": max(1, stride)}, binary=True)
 
-    def samples(self, run: Any, segments: str | Sequence[str] | None = None) -> SampleSet:
+    def samples(self, run: Any, segments: str | Sequence[str] | None = None, *,
+                stride: int = 1) -> SampleSet:
         """The run's samples as the journal gives them (``Store.samples``)."""
-        return sample_set(self._sample_query(SAMPLE_SET_COLUMNS, run, segments))
+        return sample_set(self._sample_query(SAMPLE_SET_COLUMNS, run, segments, stride))
 
-    def sample_rows(self, run: Any, segments: str | Sequence[str] | None = None
-                    ) -> list[Sample]:
-        return sample_list(self._sample_query(SAMPLE_COLUMNS, run, segments))
+    def sample_rows(self, run: Any, segments: str | Sequence[str] | None = None, *,
+                    stride: int = 1) -> list[Sample]:
+        return sample_list(self._sample_query(SAMPLE_COLUMNS, run, segments, stride))
 
     def certificate(self, number: str) -> StoredCertificate:
         rows = self._query("SELECT * FROM certificates WHERE store_uid = %(s)s AND number = "

@@ -54,26 +54,31 @@ class Samples(StoreFile):
                 "(?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
             self._link(conn, run.id, {"samples": (top + 1, top + len(rows))})
 
-    def _sample_query(self, columns: str, run: RunKey,
-                      segments: str | Sequence[str] | None) -> list[tuple[Any, ...]]:
+    def _sample_query(self, columns: str, run: RunKey, segments: str | Sequence[str] | None,
+                      stride: int = 1) -> list[tuple[Any, ...]]:
         sql, args = f"SELECT {columns} FROM samples WHERE run_id = ?", [self._ref(run).id]
         if segments is not None:
             wanted = [segments] if isinstance(segments, str) else list(segments)
             sql += f" AND segment IN ({','.join('?' * len(wanted))})"
             args += wanted
+        if stride > 1:  # every stride-th row (a run's rows have consecutive ids)
+            sql += " AND id % ? = 0"
+            args.append(stride)
         return self._rows(sql + " ORDER BY id", args)
 
-    def samples(self, run: RunKey, segments: str | Sequence[str] | None = None) -> SampleSet:
-        """The run's samples in arrival order, t_s = device time; optionally some segments.
+    def samples(self, run: RunKey, segments: str | Sequence[str] | None = None, *,
+                stride: int = 1) -> SampleSet:
+        """The run's samples in arrival order, t_s = device time; optionally some segments,
+        and only every ``stride``-th (a drawing of a long run: the web pages' report).
 
         An optional column (temperature, axis angles) is given only if every row has it.
         """
-        return sample_set(self._sample_query(SAMPLE_SET_COLUMNS, run, segments))
+        return sample_set(self._sample_query(SAMPLE_SET_COLUMNS, run, segments, stride))
 
-    def sample_rows(self, run: RunKey, segments: str | Sequence[str] | None = None
-                    ) -> list[Sample]:
-        """Every stored sample of the run, in arrival order."""
-        return sample_list(self._sample_query(SAMPLE_COLUMNS, run, segments))
+    def sample_rows(self, run: RunKey, segments: str | Sequence[str] | None = None, *,
+                    stride: int = 1) -> list[Sample]:
+        """Every stored sample of the run (every ``stride``-th), in arrival order."""
+        return sample_list(self._sample_query(SAMPLE_COLUMNS, run, segments, stride))
 
     def segments(self, run: RunKey) -> list[str]:
         """The run's segment labels in the order they were first recorded."""

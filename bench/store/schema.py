@@ -250,7 +250,17 @@ V5 = Migration(5, "the store's identity: a uuid4 made once, which keys its rows 
     *_append_only("store_identity"),
 ))
 
-MIGRATIONS: tuple[Migration, ...] = (V1, V2, V3, V4, V5)
+V6 = Migration(6, "indexes for reading a long history (the web pages): a run's segments, "
+               "and the runs by start, procedure, status, verdict, station and sub", (
+    "CREATE INDEX samples_run_segment ON samples(run_id, segment)",
+    "CREATE INDEX runs_started ON runs(started_at)",
+    "CREATE INDEX runs_procedure ON runs(procedure)",
+    # the expressions of bench.store.runs.STATION_CODE_SQL and SENSOR_SERIAL_SQL
+    "CREATE INDEX runs_station_code ON runs(json_extract(bench_config, '$.station.code'))",
+    "CREATE INDEX runs_sensor_serial ON runs(json_extract(devices, '$.sensor.serial'))",
+))
+
+MIGRATIONS: tuple[Migration, ...] = (V1, V2, V3, V4, V5, V6)
 SCHEMA_VERSION = MIGRATIONS[-1].version
 
 

@@ -232,3 +232,35 @@ def test_cli_hash_password_line_is_accepted(capsys: pytest.CaptureFixture[str],
     users.write_text("qm:plain-text\n")
     with pytest.raises(UserInputError, match="line 1"):
         PasswordFile(users)
+
+
+def test_a_long_run_is_checked_in_the_background_and_drawn_thinned(
+        client: TestClient, lab: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    from bench.app.web import checks, report_cache
+
+    monkeypatch.setattr(checks, "SYNC_SAMPLES", 100)  # run0 has 300 samples
+    monkeypatch.setattr(checks, "DEFER_S", 0.0)
+    monkeypatch.setattr(report_cache, "PAGE_SAMPLES", 100)
+    web = client.app.state.web
+    monkeypatch.setattr(web, "checks", checks.IntegrityChecks())
+    uid = lab["uids"]["run0"]
+    first = client.get(f"/runs/{uid}").text
+    assert "checking the chain and seal of 300 samples" in first
+    assert 'data-refresh="5"' in first and "one sample in 3" in first
+    web.checks.wait()
+    assert "chain verified up to record" in client.get(f"/runs/{uid}").text
+    monkeypatch.setattr(web, "reports", report_cache.ReportCache())
+    client.get(f"/runs/{uid}/report")
+    client.get(f"/runs/{uid}/report.html")
+    assert web.reports.renders == 2  # one from a third of the samples, one from them all
+
+
+def test_samples_every_kth(lab: dict[str, Any]) -> None:
+    from bench.store import Store
+
+    with Store.open(lab["path"], read_only=True) as store:
+        uid = lab["uids"]["run0"]
+        every = store.samples(uid)
+        third = store.samples(uid, stride=3)
+        assert len(third) == 100 and len(store.sample_rows(uid, stride=3)) == 100
+        assert set(third.t_s) <= set(every.t_s)

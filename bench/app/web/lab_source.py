@@ -52,8 +52,10 @@ def lab_filter(where: RunFilter) -> tuple[str, dict[str, Any]]:
 class LabSource:
     """The whole lab's record, read only."""
 
-    def __init__(self, conn: Any, label: str, keys: KeyStore | None) -> None:
+    def __init__(self, conn: Any, label: str, keys: KeyStore | None,
+                 reconnect: Callable[[], Any] | None = None) -> None:
         self.conn, self.label, self.keys = conn, label, keys
+        self._reconnect = reconnect  # a connection of its own for a long chain check
         self._trust: Trust | None = keys.trust_at if keys is not None and keys.has_ca else None
         self._lock = threading.Lock()  # one connection: one query at a time
 
@@ -66,10 +68,14 @@ class LabSource:
         from bench.lab.schema import check_version
 
         url = lab_url(config, url)
-        conn = connect(url, config.lab.timeout_s, autocommit=True)
-        conn.execute("SET default_transaction_read_only = on")
+
+        def reader() -> Any:
+            conn = connect(url, config.lab.timeout_s, autocommit=True)
+            conn.execute("SET default_transaction_read_only = on")
+            return conn
+        conn = reader()
         check_version(conn)
-        return cls(conn, f"lab store {redacted(url)}", keys)
+        return cls(conn, f"lab store {redacted(url)}", keys, reader)
 
     def _locked(self, fn: Callable[..., Any], *args: Any) -> Any:
         with self._lock:
@@ -117,7 +123,12 @@ class LabSource:
         return reader, Filed(code, self._locked(reader.get_run, key))
 
     def integrity(self, reader: RunReader, run: Run) -> ChainStatus:
-        return self._locked(verify_run, reader, run, self._trust)
+        """The run's chain and seal, checked on a connection of its own where there is one
+        (a long run's check takes seconds; the pages' queries go on meanwhile)."""
+        if self._reconnect is None or not isinstance(reader, LabStore):
+            return self._locked(verify_run, reader, run, self._trust)
+        with self._reconnect() as conn:
+            return verify_run(LabStore(conn, reader.station), run, self._trust)
 
     def certificates(self) -> list[Filed]:
         return [Filed(s.code, c) for s in self._stations()

@@ -14,6 +14,7 @@ from starlette.responses import Response
 
 from bench.app.web import params
 from bench.app.web.params import BadInput
+from bench.app.web.report_cache import Thinned
 from bench.outcomes import RUN_STATUSES, RUN_VERDICTS
 from bench.store import Run, StoredCertificate
 
@@ -57,34 +58,51 @@ def _run(web: Web, request: Request) -> tuple[Any, Any]:
 def run(web: Web, request: Request) -> Response:
     reader, filed = _run(web, request)
     r: Run = filed.item
-    integrity = web.source.integrity(reader, r)
-    return web.page("run.html", station=filed.station, run=r, integrity=integrity,
+    key = _state(reader, r)
+    checked = web.checks.get(key, r.sample_count, lambda: web.source.integrity(reader, r))
+    return web.page("run.html", station=filed.station, run=r, checked=checked,
+                    stride=Thinned(reader, r.sample_count).stride,
                     results=reader.results(r.ref), checks=reader.measurements(r.ref),
                     events=reader.events(r.ref)[-50:], certificates=reader.certificates(r.ref),
-                    segments=[s for s in reader.segments(r.ref) if s],
-                    address=request.path_params["uid"], refresh=r.status == "running")
+                    segments=_segments(web, reader, r),
+                    address=request.path_params["uid"],
+                    refresh=5 if checked is None else 30 if r.status == "running" else None)
 
 
-def _report(web: Web, request: Request) -> bytes:
+def _report(web: Web, request: Request, *, full: bool) -> bytes:
+    """The run's report: drawn from every k-th sample of a long run for the page, from
+    all of them for the download (``full``); each kept per run state."""
     reader, filed = _run(web, request)
     r: Run = filed.item
-    key = (reader.store_uid(), r.id, r.status, r.sample_count)
+    thinned = Thinned(reader, r.sample_count, segments=_segments(web, reader, r))
+    drawn, stride = (reader, 1) if full or thinned.stride == 1 else (thinned, thinned.stride)
+    key = (reader.store_uid(), r.id, r.status, r.sample_count, stride)
 
     def render() -> bytes:
         from reports.html_report import render_run_report
 
-        return render_run_report(reader, r).encode()
+        return render_run_report(drawn, r).encode()
     return web.reports.get(key, render)
+
+
+def _state(reader: Any, r: Run) -> tuple[Any, ...]:
+    """What a run's kept page parts are kept under: they change only with these."""
+    return (reader.store_uid(), r.id, r.status, r.sample_count, r.ended_at)
+
+
+def _segments(web: Web, reader: Any, r: Run) -> list[str]:
+    return web.segments(_state(reader, r), lambda: [s for s in reader.segments(r.ref) if s])
 
 
 def report(web: Web, request: Request) -> Response:
     """The report for the run page's frame (headers: ``app.REPORT_CSP``)."""
-    return Response(_report(web, request), media_type="text/html; charset=utf-8")
+    return Response(_report(web, request, full=False), media_type="text/html; charset=utf-8")
 
 
 def report_download(web: Web, request: Request) -> Response:
     name = params.run_key(request.path_params["uid"])[1]
-    return Response(_report(web, request), media_type="text/html; charset=utf-8", headers={
+    return Response(_report(web, request, full=True), media_type="text/html; charset=utf-8",
+                    headers={
         "Content-Disposition": f'attachment; filename="{name}.html"',
         "Content-Security-Policy": "default-src 'none'; style-src 'unsafe-inline'; "
                                    "img-src data:; sandbox"})

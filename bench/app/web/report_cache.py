@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
+from typing import Any
 
 
 class ReportCache:
@@ -38,3 +39,30 @@ class ReportCache:
                     self._kept.popitem(last=False)
                 self._rendering.pop(key, None)
             return page
+
+
+PAGE_SAMPLES = 20_000  # about what the page's report draws from, at most (a figure's cap)
+
+
+class Thinned:
+    """A run reader whose samples are every k-th of a long run's: the report drawn for the
+    page (its figures thin to 20 000 points anyway; the numbers it prints come from the
+    stored results and checks, not from the samples).  Everything else is the reader's."""
+
+    def __init__(self, reader: Any, sample_count: int, cap: int | None = None,
+                 segments: list[str] | None = None) -> None:
+        self._reader, self._segments = reader, segments
+        self.stride = max(1, -(-sample_count // (cap or PAGE_SAMPLES)))
+
+    def segments(self, run: Any) -> list[str]:
+        """The run's segment labels (given: the page's, kept by run state)."""
+        return self._segments if self._segments is not None else self._reader.segments(run)
+
+    def samples(self, run: Any, segments: Any = None) -> Any:
+        return self._reader.samples(run, segments, stride=self.stride)
+
+    def sample_rows(self, run: Any, segments: Any = None) -> Any:
+        return self._reader.sample_rows(run, segments, stride=self.stride)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._reader, name)

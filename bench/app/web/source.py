@@ -7,8 +7,6 @@ lab is behind it; ``bench.app.web.lab_source`` is the lab store's."""
 from __future__ import annotations
 
 import re
-import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -90,10 +88,9 @@ class JournalSource:
 
     def __init__(self, store_path: Path, keys: KeyStore | None) -> None:
         self.store = Store.open(store_path, read_only=True)
-        self.label = str(store_path)
+        self.path, self.label = store_path, str(store_path)
         self.keys = keys
         self._trust: Trust | None = keys.trust_at if keys is not None and keys.has_ca else None
-        self._lock = threading.Lock()  # the store's one connection: one query at a time
         self.code = self._code()
 
     def _code(self) -> str:
@@ -101,43 +98,42 @@ class JournalSource:
         runs = self.store.list_runs(1)
         return station_of(runs[0], runs[0].station or "this bench") if runs else "this bench"
 
-    def _locked(self, fn: Callable[..., Any], *args: Any) -> Any:
-        with self._lock:
-            return fn(*args)
-
     def stations(self) -> list[str]:
         """The station codes to filter by (none for a bench without a code)."""
         return [self.code] if _CODE.match(self.code) else []
 
     def procedures(self) -> list[str]:
-        return self._locked(self.store.procedures)
+        return self.store.procedures()
 
     def find_runs(self, where: RunFilter, offset: int, limit: int
                   ) -> tuple[list[Filed], int]:
-        runs, total = self._locked(self.store.find_runs, where, offset, limit)
+        runs, total = self.store.find_runs(where, offset, limit)
         return [Filed(station_of(r, self.code), r) for r in runs], total
 
     def run(self, station: str | None, key: str) -> tuple[RunReader, Filed]:
-        run = self._locked(self.store.get_run, key)
+        run = self.store.get_run(key)
         return self.store, Filed(station_of(run, self.code), run)
 
     def integrity(self, reader: RunReader, run: Run) -> ChainStatus:
-        return self._locked(verify_run, reader, run.uid, self._trust)
+        """The run's chain and seal, checked on a connection of its own (a long run's check
+        takes seconds; the pages' queries go on meanwhile on theirs)."""
+        with Store.open(self.path, read_only=True) as own:
+            return verify_run(own, run.uid, self._trust)
 
     def certificates(self) -> list[Filed]:
-        return [Filed(self.code, c) for c in self._locked(self.store.certificates)]
+        return [Filed(self.code, c) for c in self.store.certificates()]
 
     def certificate(self, number: str) -> tuple[RunReader, Filed]:
-        return self.store, Filed(self.code, self._locked(self.store.certificate, number))
+        return self.store, Filed(self.code, self.store.certificate(number))
 
     def certificate_file(self, number: str, name: str) -> bytes:
-        return self._locked(self.store.certificate_file, number, name)
+        return self.store.certificate_file(number, name)
 
     def trends(self) -> list[TrendRow]:
-        return self._locked(self.store.trends)
+        return self.store.trends()
 
     def benches(self) -> list[BenchState]:
-        last = self._locked(self.store.list_runs, 1)
+        last = self.store.list_runs(1)
         name = ((last[0].bench_config.get("station") or {}).get("name") or "this bench") \
             if last else "this bench"
         return [BenchState(self.code, name, self.store.store_uid(), last[0] if last else None,
