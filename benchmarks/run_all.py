@@ -24,7 +24,7 @@ from targets import parse
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ("optimizers.py", "optimizer_shapes.py", "sim_revolution.py", "frame_parser.py",
            "sensor_parse.py", "sensor_reply_latency.py", "modbus_poll.py", "store_write.py",
-           "cal_binary32.py", "lab_sync.py",
+           "cal_binary32.py", "lab_sync.py", "web.py",
            "lockstep_run.py", "pairing_spin.py", "uncertainty_mc.py", "nightly_campaign.py",
            "paper_reproduction.py")
 

@@ -8,7 +8,8 @@ recorded through the store's own writer (chained, with a calibration result, so 
 checks its chain and its report draws every figure) and the rest generated as rows (SQL),
 spread over the other runs with two procedures, four statuses, three verdicts, 50 subs and
 a year of start dates.  The app is called in-process (Starlette's test client: the ASGI app,
-the templates, the store; no socket).  After a warm-up of 20 requests, ``--requests`` each:
+the templates, the store; no socket).  After a warm-up (a 6000-sample run's page and report,
+which loads matplotlib's fonts, and 20 runs pages), ``--requests`` each:
 
 1. the runs page with filters (station, procedure, status, verdict, sub, a date range and a
    page, drawn at random, seeded): p95 ≤ 200 ms;
@@ -104,13 +105,14 @@ def build(folder: Path, runs: int, samples: int, big: int) -> tuple[Path, str]:
     path = folder / "lab.sqlite"
     t0 = time.perf_counter()
     with Store.open(path, actor="bench") as store:
+        small = big_run(store, 6000)  # the warm-up's: the first figures drawn (fonts, caches)
         uid = big_run(store, big)
         t1 = time.perf_counter()
         generated(store, runs - 1, samples - big)
     print(f"store: {runs} runs, {samples} samples ({big} in {uid}) built in "
           f"{time.perf_counter() - t0:.0f} s (the big run {t1 - t0:.0f} s); "
           f"{path.stat().st_size / 1e9:.2f} GB")
-    return path, uid
+    return path, uid, small
 
 
 def runs_query(rng: random.Random) -> str:
@@ -151,11 +153,14 @@ def main() -> None:
     from starlette.testclient import TestClient
 
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
-        path, uid = build(Path(tmp), args.runs, args.samples, args.big)
+        path, uid, small = build(Path(tmp), args.runs, args.samples, args.big)
         source = JournalSource(path, None)
         with TestClient(create_app(source)) as client:
             rng = random.Random(27)
             web = client.app.state.web
+            cold = timed(client, f"/runs/{small}") + timed(client, f"/runs/{small}/report")
+            for _ in range(20):  # the warm-up
+                timed(client, runs_query(rng))
             first = timed(client, f"/runs/{uid}") + timed(client, f"/runs/{uid}/report")
             t = time.perf_counter()
             web.checks.wait()
@@ -163,8 +168,6 @@ def main() -> None:
             t = time.perf_counter()
             timed(client, f"/runs/{uid}/report.html")
             full = time.perf_counter() - t
-            for _ in range(20):
-                timed(client, runs_query(rng))
             lists = [timed(client, runs_query(rng)) for _ in range(args.requests)]
             print(f"runs page: median {statistics.median(lists) * 1e3:.0f} ms, p95 "
                   f"{p95(lists) * 1e3:.0f} ms, max {max(lists) * 1e3:.0f} ms "
@@ -172,6 +175,8 @@ def main() -> None:
             page = [timed(client, f"/runs/{uid}") for _ in range(20)]
             cached = [timed(client, f"/runs/{uid}") + timed(client, f"/runs/{uid}/report")
                       for _ in range(args.requests)]
+            print(f"a 6000-sample run's page and report as the server's first request: "
+                  f"{cold:.2f} s (imports, fonts)")
             print(f"big run: first view {first:.2f} s (its chain and seal checked in the "
                   f"background by {checked:.1f} s); the full-resolution report's download "
                   f"{full:.1f} s; cached view median "
