@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import pytest
 
-TIERS = ("realtime", "subprocess", "cluster", "slow")
+TIERS = ("realtime", "subprocess", "cluster", "browser", "slow")
 """The markers that take a test out of the fast tier (pyproject.toml registers them; a new
 tier such as ``postgres`` goes in both places).  A test with none of them is held to the
 CPU budget."""

@@ -264,3 +264,22 @@ def test_samples_every_kth(lab: dict[str, Any]) -> None:
         third = store.samples(uid, stride=3)
         assert len(third) == 100 and len(store.sample_rows(uid, stride=3)) == 100
         assert set(third.t_s) <= set(every.t_s)
+
+
+def test_nightly_last_nights_failures_from_its_folder(client: TestClient, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+
+    web = client.app.state.web
+    (tmp_path / "nightly.json").write_text(json.dumps({"night": "2026-12-07", "cases": [
+        {"case_id": "ok-case", "passed": True, "checks": [], "regressions": []},
+        {"case_id": "bad-case", "passed": False, "error": None, "regressions": [],
+         "checks": [{"name": "azimuth", "value": 0.9, "op": "<=", "limit": 0.5,
+                     "passed": False}], "kept": [f"{tmp_path}/kept/{SCRIPT}.sqlite"]}]}))
+    monkeypatch.setattr(web, "nightly_dir", tmp_path)
+    text = client.get("/nightly").text
+    assert "bad-case" in text and "azimuth: 0.9 vs &lt;= 0.5" in text
+    assert "ok-case" not in text.split("Last night")[1].split("<h2>azimuth")[0]
+    assert SCRIPT not in text
+    monkeypatch.setattr(web, "nightly_dir", tmp_path / "missing")
+    assert "cannot read it" in client.get("/nightly").text
