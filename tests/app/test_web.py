@@ -283,3 +283,13 @@ def test_nightly_last_nights_failures_from_its_folder(client: TestClient, tmp_pa
     assert SCRIPT not in text
     monkeypatch.setattr(web, "nightly_dir", tmp_path / "missing")
     assert "cannot read it" in client.get("/nightly").text
+
+
+def test_cli_tls_needs_both_files(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from bench.app import cli
+
+    assert cli.main(["web", "--tls-cert", str(tmp_path / "c.pem")]) == 2
+    assert "--tls-cert and --tls-key together" in capsys.readouterr().err
+    assert cli.main(["web", "--tls-cert", str(tmp_path / "c.pem"), "--tls-key",
+                     str(tmp_path / "k.pem")]) == 2
+    assert "no such file" in capsys.readouterr().err
