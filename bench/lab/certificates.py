@@ -94,7 +94,71 @@ def station_of_certificate(conn: Any, number: str) -> Station:
     return Station(*row)
 
 
-class LabBook(LabStore):
+class LabCertificates(LabStore):
+    """One station's runs and every certificate on them, read: the lab-numbered ones and
+    the legacy ones pushed from its journal (the web pages and ``LabBook`` read through
+    this; it writes nothing)."""
+
+    def certificate(self, number: str) -> StoredCertificate:
+        """A lab-numbered certificate of this station, else a legacy one (pushed from its
+        journal: read only here; its id negative, so that it is never taken for a lab
+        row)."""
+        rows = self._query("SELECT * FROM lab_certificates WHERE store_uid = %(s)s AND "
+                           "number = %(n)s", {"n": number})
+        if rows:
+            return self._lab_certificate(rows[0])
+        return _legacy(LabStore.certificate(self, number))
+
+    def certificates(self, run: Any = None) -> list[StoredCertificate]:
+        """The legacy certificates (oldest first), then the lab's."""
+        legacy = [_legacy(c) for c in LabStore.certificates(self, run)]
+        where = "" if run is None else "AND run_id = %(r)s"
+        rows = self._query(f"SELECT * FROM lab_certificates WHERE store_uid = %(s)s {where} "
+                           "ORDER BY id", {} if run is None else {"r": self._id(run)})
+        return legacy + [self._lab_certificate(r) for r in rows]
+
+    @staticmethod
+    def numbered_by(cert: StoredCertificate) -> str:
+        """``lab`` (lab-wide numbers) or ``bench`` (a legacy number, unique per station)."""
+        return "lab" if cert.id > 0 else "bench"
+
+    def certificate_file(self, number: str, name: str) -> bytes:
+        cert = self.certificate(number)
+        table, key = ("lab_certificate_files", "certificate_id = %(c)s") if cert.id > 0 else \
+            ("certificate_files", "store_uid = %(s)s AND certificate_id = %(c)s")
+        rows = self._tuples(f"SELECT content FROM {table} WHERE {key} AND name = %(f)s",
+                            {"c": abs(cert.id), "f": name})
+        if not rows:
+            raise UserInputError(f"certificate {number} has no file {name!r}; it has "
+                                 f"{', '.join(cert.files)}")
+        return bytes(rows[0][0])
+
+    def _lab_certificate(self, r: dict[str, Any]) -> StoredCertificate:
+        args = {"c": r["id"]}
+        files = dict(self._tuples("SELECT name, sha256 FROM lab_certificate_files WHERE "
+                                  "certificate_id = %(c)s ORDER BY id", args))
+        actions = tuple(
+            CertificateAction(a["id"], a["action"], a["t"], a["actor"], a["reason"],
+                              None if a["data"] is None else json.loads(a["data"]))
+            for a in self._query("SELECT * FROM lab_certificate_actions WHERE "
+                                 "certificate_id = %(c)s ORDER BY id", args))
+        return StoredCertificate(r["id"], r["number"], r["run_id"], r["issued_at"],
+                                 r["issued_by"], json.loads(r["document"]), files,
+                                 r["replaces"], actions)
+
+    def lab_record(self, cert: StoredCertificate) -> dict[str, Any]:
+        """What the lab adds to a certificate it numbered (nothing for a legacy one): the
+        database user of its issue and of each action, the issuing PC's clock and offset."""
+        if cert.id < 0:
+            return {}
+        [row] = self._query("SELECT db_user, bench_time, clock_offset_s FROM lab_certificates "
+                            "WHERE id = %(c)s", {"c": cert.id})
+        users = dict(self._tuples("SELECT id, db_user FROM lab_certificate_actions WHERE "
+                                  "certificate_id = %(c)s", {"c": cert.id}))
+        return {**row, "action_db_users": [users[a.id] for a in cert.actions]}
+
+
+class LabBook(LabCertificates):
     """One station's runs and the lab's certificates on them (the bench store's certificate
     methods), over a connection that is not autocommit."""
 
@@ -234,66 +298,6 @@ class LabBook(LabStore):
         self.conn.execute("INSERT INTO lab_audit (action, actor, store_uid, run_id, data) "
                           "VALUES (%s, %s, %s, %s, %s)",
                           (action, actor or self.actor, self._uid, run_id, json.dumps(data)))
-
-    # --- reading -------------------------------------------------------------------------
-    def certificate(self, number: str) -> StoredCertificate:
-        """A lab-numbered certificate of this station, else a legacy one (pushed from its
-        journal: read only here; its id negative, so that it is never taken for a lab
-        row)."""
-        rows = self._query("SELECT * FROM lab_certificates WHERE store_uid = %(s)s AND "
-                           "number = %(n)s", {"n": number})
-        if rows:
-            return self._lab_certificate(rows[0])
-        return _legacy(LabStore.certificate(self, number))
-
-    def certificates(self, run: Any = None) -> list[StoredCertificate]:
-        """The legacy certificates (oldest first), then the lab's."""
-        legacy = [_legacy(c) for c in LabStore.certificates(self, run)]
-        where = "" if run is None else "AND run_id = %(r)s"
-        rows = self._query(f"SELECT * FROM lab_certificates WHERE store_uid = %(s)s {where} "
-                           "ORDER BY id", {} if run is None else {"r": self._id(run)})
-        return legacy + [self._lab_certificate(r) for r in rows]
-
-    @staticmethod
-    def numbered_by(cert: StoredCertificate) -> str:
-        """``lab`` (lab-wide numbers) or ``bench`` (a legacy number, unique per station)."""
-        return "lab" if cert.id > 0 else "bench"
-
-    def certificate_file(self, number: str, name: str) -> bytes:
-        cert = self.certificate(number)
-        table, key = ("lab_certificate_files", "certificate_id = %(c)s") if cert.id > 0 else \
-            ("certificate_files", "store_uid = %(s)s AND certificate_id = %(c)s")
-        rows = self._tuples(f"SELECT content FROM {table} WHERE {key} AND name = %(f)s",
-                            {"c": abs(cert.id), "f": name})
-        if not rows:
-            raise UserInputError(f"certificate {number} has no file {name!r}; it has "
-                                 f"{', '.join(cert.files)}")
-        return bytes(rows[0][0])
-
-    def _lab_certificate(self, r: dict[str, Any]) -> StoredCertificate:
-        args = {"c": r["id"]}
-        files = dict(self._tuples("SELECT name, sha256 FROM lab_certificate_files WHERE "
-                                  "certificate_id = %(c)s ORDER BY id", args))
-        actions = tuple(
-            CertificateAction(a["id"], a["action"], a["t"], a["actor"], a["reason"],
-                              None if a["data"] is None else json.loads(a["data"]))
-            for a in self._query("SELECT * FROM lab_certificate_actions WHERE "
-                                 "certificate_id = %(c)s ORDER BY id", args))
-        return StoredCertificate(r["id"], r["number"], r["run_id"], r["issued_at"],
-                                 r["issued_by"], json.loads(r["document"]), files,
-                                 r["replaces"], actions)
-
-    def lab_record(self, cert: StoredCertificate) -> dict[str, Any]:
-        """What the lab adds to a certificate it numbered (nothing for a legacy one): the
-        database user of its issue and of each action, the issuing PC's clock and offset."""
-        if cert.id < 0:
-            return {}
-        [row] = self._query("SELECT db_user, bench_time, clock_offset_s FROM lab_certificates "
-                            "WHERE id = %(c)s", {"c": cert.id})
-        users = dict(self._tuples("SELECT id, db_user FROM lab_certificate_actions WHERE "
-                                  "certificate_id = %(c)s", {"c": cert.id}))
-        return {**row, "action_db_users": [users[a.id] for a in cert.actions]}
-
 
 def _legacy(cert: StoredCertificate) -> StoredCertificate:
     """A certificate of the mirrored journal, its id negated: never taken for a lab row."""

@@ -302,3 +302,27 @@ def test_a_series_held_too_long_by_another_issue_is_refused_and_nothing_written(
         "for 1 s (a bench stuck while rendering?); nothing was issued; try again\n")
     assert list(out.iterdir()) == [] and lab_numbers(lab_url) == []
     assert cli.main(issue_args(lab, config, out)) == 0  # the holder gone, the lock with it
+
+
+def test_the_web_pages_over_the_lab_show_a_lab_numbered_certificate_and_serve_its_files(
+        lab, lab_url, tmp_path) -> None:  # noqa: F811
+    from starlette.testclient import TestClient
+
+    from bench.app.web.app import create_app
+    from bench.app.web.lab_source import LabSource
+    from bench.config import load_config
+
+    bench = join_bench(lab, tmp_path / "W1", "W1", lab_url)
+    assert cli.main(issue_args(lab, bench, tmp_path / "W1" / "out")) == 0
+    [(number, _, _)] = lab_numbers(lab_url)
+    source = LabSource.connect(load_config(bench), None)
+    try:
+        with TestClient(create_app(source)) as client:
+            assert number in client.get("/certificates").text
+            page = client.get(f"/certificates/{number}")
+            assert page.status_code == 200 and "W1" in page.text
+            pdf = client.get(f"/certificates/{number}/{number}.pdf")
+            assert pdf.status_code == 200 and pdf.content.startswith(b"%PDF")
+            assert pdf.content == (tmp_path / "W1" / "out" / f"{number}.pdf").read_bytes()
+    finally:
+        source.close()

@@ -22,6 +22,7 @@ from bench.integrity.chain import ChainStatus, Trust
 from bench.integrity.keys import KeyStore
 from bench.integrity.reader import RunReader
 from bench.integrity.verification import verify_run
+from bench.lab.certificates import LabCertificates
 from bench.lab.reader import LabStore, Station, split_run_key, stations
 from bench.store import Run, TrendRow
 from bench.store.runs import RunFilter, run_from_row
@@ -107,9 +108,11 @@ class LabSource:
             if count["n"] > offset else []
         return [Filed(r["station_code"], run_from_row(r)) for r in rows], int(count["n"])
 
-    def _reader(self, code: str) -> LabStore:
+    def _reader(self, code: str) -> LabCertificates:
+        """One station's runs with every certificate on them: the lab-numbered ones (issue
+        25) and the legacy ones its journal brought."""
         [station] = self._stations(code)
-        return LabStore(self.conn, station)
+        return LabCertificates(self.conn, station)
 
     def run(self, station: str | None, key: str) -> tuple[RunReader, Filed]:
         code, key = split_run_key(f"{station}:{key}" if station else key)
@@ -132,10 +135,12 @@ class LabSource:
 
     def certificates(self) -> list[Filed]:
         return [Filed(s.code, c) for s in self._stations()
-                for c in self._locked(LabStore(self.conn, s).certificates)]
+                for c in self._locked(LabCertificates(self.conn, s).certificates)]
 
     def _certificate_station(self, number: str) -> str:
-        rows = self._rows("SELECT st.code FROM certificates c JOIN stations st ON "
+        rows = self._rows("SELECT st.code FROM lab_certificates c JOIN stations st ON "
+                          "st.store_uid = c.store_uid WHERE c.number = %(n)s", {"n": number}) \
+            or self._rows("SELECT st.code FROM certificates c JOIN stations st ON "
                           "st.store_uid = c.store_uid WHERE c.number = %(n)s ORDER BY st.code",
                           {"n": number})
         if not rows:
@@ -148,12 +153,8 @@ class LabSource:
         return reader, Filed(code, self._locked(reader.certificate, number))
 
     def certificate_file(self, number: str, name: str) -> bytes:
-        rows = self._rows("SELECT f.content FROM certificate_files f JOIN certificates c ON "
-                          "c.store_uid = f.store_uid AND c.id = f.certificate_id WHERE "
-                          "c.number = %(n)s AND f.name = %(f)s", {"n": number, "f": name})
-        if not rows:
-            raise UserInputError(f"certificate {number} has no file {name!r}")
-        return bytes(rows[0]["content"])
+        reader = self._reader(self._certificate_station(number))
+        return self._locked(reader.certificate_file, number, name)
 
     def trends(self) -> list[TrendRow]:
         return []  # not mirrored (module docstring)
