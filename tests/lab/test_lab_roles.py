@@ -160,6 +160,29 @@ def test_an_auditor_reads_and_inserts_nothing(lab) -> None:
         assert f"permission denied for table {table}" in err
 
 
+def test_the_web_pages_read_the_lab_through_the_auditors_login(lab, tmp_path) -> None:
+    """``magbench web --lab`` under the login meant for it (issue 27): every page a 200,
+    the bench's runs listed, nothing it could write."""
+    from starlette.testclient import TestClient
+
+    from bench.app.web.app import create_app
+    from bench.app.web.lab_source import LabSource
+    from bench.config import load_config
+
+    (tmp_path / "web").mkdir()
+    config = write_config(tmp_path / "web", lab["path"], "B7", lab["auditor"])
+    source = LabSource.connect(load_config(config), None)
+    try:
+        with TestClient(create_app(source)) as client:
+            for page in ("/", "/runs", "/certificates", "/approvals", "/nightly", "/benches"):
+                assert client.get(page).status_code == 200, page
+            runs = client.get("/runs").text
+            assert all(f'href="/runs/{uid}"' in runs for uid in lab["uids"])
+            assert client.get(f"/runs/{lab['uids'][0]}").status_code == 200
+    finally:
+        source.close()
+
+
 def test_an_approver_may_insert_certificate_actions_and_files_only(lab) -> None:
     with psycopg.connect(lab["approver"]) as conn:
         for table in APPROVER_TABLES:
