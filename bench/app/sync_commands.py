@@ -58,16 +58,19 @@ def bench_key(args: argparse.Namespace, config: BenchConfig) -> Any:
 
 
 def sync_once(config: BenchConfig, key: Any = None, **options: Any) -> Any:
-    """One sync of the configured bench (the CLI's and the benchmark's)."""
+    """One sync of the configured bench (the CLI's and the benchmark's).  While the bench
+    records a run, the sync works at ``RECORDING_DUTY`` of the time (its samples' commits
+    must not wait on it), between runs at full speed."""
     from bench.lab.connection import connect, lab_errors, lab_url
     from bench.lab.journal import open_journal
-    from bench.lab.sync import Sync, registered_station
+    from bench.lab.sync import RECORDING_DUTY, Sync, registered_station
 
     url = lab_url(config)
     with open_journal(config.store.path) as journal, lab_errors(url), \
             connect(url, config.lab.timeout_s) as conn:
         assert journal.store_uid is not None
         station = registered_station(conn, journal.store_uid, config.station.code)
+        options.setdefault("duty", lambda: RECORDING_DUTY if journal.recording() else 1.0)
         return Sync(journal, conn, station, url, key=key, **options).once()
 
 

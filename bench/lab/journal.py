@@ -62,6 +62,11 @@ class Journal:
         return self._conn.execute("SELECT id, uid FROM runs WHERE status <> 'running' "
                                   "ORDER BY id").fetchall()
 
+    def recording(self) -> bool:
+        """Whether a run is in progress on the bench (its writer committing samples)."""
+        return self._conn.execute("SELECT 1 FROM runs WHERE status = 'running' LIMIT 1"
+                                  ).fetchone() is not None
+
     def chain_heads(self) -> dict[int, str]:
         """Each run's last chain digest (SQLite takes the bare column from the max row)."""
         return {r: d for r, d, _ in self._conn.execute(

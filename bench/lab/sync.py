@@ -75,18 +75,29 @@ class BenchKey:
     expiry: str | None = None
 
 
+# The share of the wall clock a sync may work while the bench records a run: the rest of
+# each chunk's time it sleeps.  A sync at full speed, even at nice 19, doubles the p95 of
+# the bench's sample commits on a two-core PC (measured on this machine kind: its commits
+# are CPU, not disk, with synchronous=NORMAL); at a quarter it adds about a tenth
+# (benchmarks/lab_sync.py), and between runs it works at full speed.
+RECORDING_DUTY = 0.25
+
+
 class Sync:
     """One bench's sync into the lab store over one connection (``conn``, not autocommit).
 
     ``on_chunk(table, rows)`` is called after each committed chunk (progress, and the fault
-    tests' hook)."""
+    tests' hook).  ``duty()`` is the share of the wall clock the sync may work at the
+    moment (1: no pause); after each chunk it sleeps for the rest."""
 
     def __init__(self, journal: Journal, conn: Any, station: Station, url: str, *,
                  chunk_rows: int = CHUNK_ROWS, key: BenchKey | None = None,
-                 on_chunk: Callable[[str, int], None] | None = None) -> None:
+                 on_chunk: Callable[[str, int], None] | None = None,
+                 duty: Callable[[], float] | None = None) -> None:
         self.journal, self.conn, self.station, self.url = journal, conn, station, url
         self.chunk_rows, self.key = chunk_rows, key or BenchKey()
         self.on_chunk = on_chunk
+        self.duty = duty
         self._temp_ready = False
 
     def once(self) -> SyncReport:
@@ -155,12 +166,20 @@ class Sync:
     def _push(self, table: str, where: str, args: tuple[Any, ...], report: SyncReport,
               after_id: int = 0) -> None:
         for rows in self.journal.chunks(table, where, args, self.chunk_rows, after_id):
+            began = time.perf_counter()
             inserted = self._chunk(table, rows)
+            self._pace(time.perf_counter() - began)
             report.chunks += 1
             report.rows_sent += len(rows)
             report.rows_inserted += inserted
             if self.on_chunk is not None:
                 self.on_chunk(table, len(rows))
+
+    def _pace(self, worked_s: float) -> None:
+        """Sleep so that the chunk just done took no more than ``duty()`` of the time."""
+        share = 1.0 if self.duty is None else self.duty()
+        if 0.0 < share < 1.0:
+            time.sleep(worked_s * (1.0 / share - 1.0))
 
     def _chunk(self, table: str, rows: list[tuple[Any, ...]]) -> int:
         """One transaction: COPY into the temporary table, insert what is new, and compare

@@ -240,3 +240,28 @@ def test_certificates_their_files_and_actions_arrive_with_the_run_or_after_it(be
         for number in ("MBL-2026-0001", "MBL-2026-0002"):
             assert lab.certificate(number) == store.certificate(number)
         assert lab.certificate("MBL-2026-0001").state == "approved"
+
+
+def test_while_the_bench_records_a_run_the_sync_works_a_quarter_of_the_time(
+        bench, capsys, monkeypatch) -> None:
+    """Each chunk is followed by a pause of 3 × its work while a run is in progress in the
+    journal (its sample commits come first), and by none once nothing records; the clock
+    is a counter here, so the pauses are exact."""
+    import re
+    import types
+
+    import bench.lab.sync as lab_sync
+
+    ticks = iter(range(10**6))
+    slept: list[float] = []
+    monkeypatch.setattr(lab_sync, "time", types.SimpleNamespace(
+        perf_counter=lambda: float(next(ticks)), sleep=slept.append))
+    code, out, _ = magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    chunks = int(re.search(r"(\d+) chunks", out).group(1))
+    assert code == 0 and chunks > 0
+    assert slept == [1.0 / lab_sync.RECORDING_DUTY - 1.0] * chunks
+    with Store.open(bench["path"]) as store:  # nothing records any more
+        store.finish_run(bench["uids"][3], "aborted", "operator", sealer=bench["sealer"])
+    slept.clear()
+    code, out, _ = magbench(capsys, "sync", "--once", "--config", str(bench["config"]))
+    assert code == 0 and f"arrived {bench['uids'][3]}" in out and slept == []
