@@ -14,6 +14,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import pytest
 from textual.widgets import Input
 
 from bench.app.console.app import MagbenchConsole
@@ -23,6 +24,12 @@ from bench.app.console.progress import ProgressState
 from bench.config import BenchConfig, StoreConfig
 from bench.ports import Axis, AxisStatus, Sample, TurntableStatus
 from bench.run import records as rec
+
+# The screens are drawn by the console's wall-clock timers (its ticks): beside a parallel
+# worker one tick too few or too many before the snapshot moved the progress bar by half a
+# cell once (test_start_confirmation, in a fresh clone's `make test`), so they run in the
+# serial part, where the machine is quiet.
+pytestmark = pytest.mark.realtime
 
 NOW = 125.0  # the frozen bench clock
 SIZE = (80, 24)
